@@ -1,0 +1,3 @@
+"""MambaTrack night UAV tracker on the ROS 2 graph."""
+
+__version__ = "0.1.0"
