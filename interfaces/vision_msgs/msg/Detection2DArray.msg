@@ -1,0 +1,3 @@
+# All objects found in one image.
+std_msgs/Header header
+vision_msgs/Detection2D[] detections

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Builds interfaces/vision_msgs with ament_cmake + rosidl from the ROS 2 PyPI wheels and installs it into
+# the virtual environment of PYTHON (default .venv/bin/python). Does nothing where vision_msgs already
+# imports (a sourced ROS install, or an earlier build), so a real vision_msgs is never shadowed.
+set -euo pipefail
+
+REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+PYTHON="${PYTHON:-$REPO/.venv/bin/python}"
+BUILD_DIR="${BUILD_DIR:-$REPO/build/vision_msgs}"
+
+if "$PYTHON" -c "import vision_msgs.msg" 2>/dev/null; then
+  echo "vision_msgs already importable from $PYTHON; nothing to build"
+  exit 0
+fi
+
+PREFIX="$("$PYTHON" -c 'import sys; print(sys.prefix)')"
+if [ "$PREFIX" = "$("$PYTHON" -c 'import sys; print(sys.base_prefix)')" ]; then
+  echo "error: $PYTHON is not a virtual environment; refusing to install vision_msgs into $PREFIX" >&2
+  exit 1
+fi
+for tool in cmake c++; do
+  command -v "$tool" >/dev/null || { echo "error: '$tool' not found; vision_msgs needs CMake >= 3.19 and a C++ compiler" >&2; exit 1; }
+done
+
+GENERATOR=()
+if [ -x "$PREFIX/bin/ninja" ]; then
+  GENERATOR=(-G Ninja -DCMAKE_MAKE_PROGRAM="$PREFIX/bin/ninja")
+fi
+
+# A build tree configured for another venv or generator cannot be reused.
+if [ -f "$BUILD_DIR/CMakeCache.txt" ] && ! grep -qx "CMAKE_INSTALL_PREFIX:PATH=$PREFIX" "$BUILD_DIR/CMakeCache.txt"; then
+  rm -rf "$BUILD_DIR"
+fi
+
+export PATH="$PREFIX/bin:$PATH"
+export AMENT_PREFIX_PATH="$PREFIX${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+
+echo "building vision_msgs into $PREFIX"
+cmake -S "$REPO/interfaces/vision_msgs" -B "$BUILD_DIR" "${GENERATOR[@]}" \
+  -DCMAKE_BUILD_TYPE=Release \
+  -DCMAKE_INSTALL_PREFIX="$PREFIX" \
+  -DCMAKE_PREFIX_PATH="$PREFIX" \
+  -DCMAKE_PROJECT_INCLUDE="$REPO/tools/wheel_include_fix.cmake" \
+  -DPython3_EXECUTABLE="$PYTHON" \
+  -DPython3_FIND_VIRTUALENV=ONLY \
+  -DBUILD_TESTING=OFF \
+  --log-level=WARNING
+cmake --build "$BUILD_DIR" --parallel "$(nproc 2>/dev/null || echo 2)"
+cmake --install "$BUILD_DIR" >/dev/null
+
+"$PYTHON" -c "from vision_msgs.msg import Detection2DArray" \
+  || { echo "error: vision_msgs was built but does not import from $PYTHON" >&2; exit 1; }
+echo "vision_msgs installed into $PREFIX"
