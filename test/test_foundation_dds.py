@@ -1,0 +1,84 @@
+"""A Detection2DArray crosses a process boundary intact over DDS (real rclpy, loopback, this run's domain).
+
+Run as a script, this file is the publishing child: conftest has already put the domain, discovery range
+and Fast DDS profile into the environment it inherits.
+"""
+import subprocess
+import sys
+import time
+
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+TOPIC = "/foundation/detections"
+QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CHILD_LIFETIME_S = 20.0
+
+
+def expected_message():
+    """Every field kind of the type set to a distinct non-default value, so a dropped field shows."""
+    from geometry_msgs.msg import PoseWithCovariance
+    from vision_msgs.msg import (BoundingBox2D, Detection2D, Detection2DArray, ObjectHypothesis,
+                                 ObjectHypothesisWithPose, Point2D, Pose2D)
+
+    msg = Detection2DArray()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_123, 456_789_012
+    msg.header.frame_id = "camera_optical"
+    for k in range(3):
+        det = Detection2D(header=msg.header, id=f"track-{k}")
+        det.bbox = BoundingBox2D(center=Pose2D(position=Point2D(x=100.25 + k, y=50.5 - k), theta=0.125 * k),
+                                 size_x=30.0 + k, size_y=20.0 * (k + 1))
+        for j in range(k + 1):
+            pose = PoseWithCovariance()
+            pose.pose.position.x, pose.pose.orientation.w = float(j), 1.0
+            pose.covariance[7 * j] = 0.01 * (j + 1)
+            det.results.append(ObjectHypothesisWithPose(
+                hypothesis=ObjectHypothesis(class_id=f"uav-{j}", score=0.9 - 0.1 * j), pose=pose))
+        msg.detections.append(det)
+    return msg
+
+
+def publish_until_killed() -> None:
+    from vision_msgs.msg import Detection2DArray
+
+    rclpy.init()
+    node = rclpy.create_node("foundation_detections_pub")
+    pub = node.create_publisher(Detection2DArray, TOPIC, QOS)
+    msg = expected_message()
+    end = time.monotonic() + CHILD_LIFETIME_S
+    while time.monotonic() < end:  # repeats, so a late match still gets one
+        pub.publish(msg)
+        time.sleep(0.1)
+
+
+def test_detection2darray_received_from_another_process():
+    from vision_msgs.msg import Detection2DArray
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    child = subprocess.Popen([sys.executable, __file__])
+    try:
+        node = rclpy.create_node("foundation_detections_sub", context=context)
+        received = []
+        node.create_subscription(Detection2DArray, TOPIC, received.append, QOS)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        deadline = time.monotonic() + 12.0
+        while not received and time.monotonic() < deadline and child.poll() is None:
+            executor.spin_once(timeout_sec=0.1)
+        assert child.poll() is None, f"publisher process exited early with {child.returncode}"
+        assert received, "no Detection2DArray arrived from the publisher process within 12 s"
+        got, want = received[0], expected_message()
+        assert len(got.detections) == 3
+        assert list(got.detections[2].results[2].pose.covariance) == list(
+            want.detections[2].results[2].pose.covariance)
+        assert got == want
+    finally:
+        child.terminate()
+        child.wait(timeout=5)
+        rclpy.shutdown(context=context)
+
+
+if __name__ == "__main__":
+    publish_until_killed()
