@@ -1,0 +1,34 @@
+"""Header and stamp helpers: stamps are integer nanoseconds of ROS time everywhere outside messages."""
+from __future__ import annotations
+
+from builtin_interfaces.msg import Time
+from std_msgs.msg import Header
+
+from .errors import MessageFieldError
+
+_NS = 1_000_000_000
+_MAX_NS = (2**31) * _NS  # builtin_interfaces/Time.sec is int32
+
+
+def stamp_to_time(stamp_ns: int) -> Time:
+    """A builtin_interfaces/Time for a non-negative nanosecond count."""
+    stamp_ns = int(stamp_ns)
+    if not 0 <= stamp_ns < _MAX_NS:
+        raise MessageFieldError("builtin_interfaces/Time", "sec", stamp_ns // _NS, "stamp out of int32 seconds range")
+    return Time(sec=stamp_ns // _NS, nanosec=stamp_ns % _NS)
+
+
+def make_header(stamp_ns: int, frame_id: str = "") -> Header:
+    """A std_msgs/Header from ROS time in nanoseconds."""
+    return Header(stamp=stamp_to_time(stamp_ns), frame_id=str(frame_id))
+
+
+def stamp_ns(header_or_stamp: Header | Time) -> int:
+    """Nanoseconds of a Header's stamp or of a Time."""
+    stamp = header_or_stamp.stamp if isinstance(header_or_stamp, Header) else header_or_stamp
+    return int(stamp.sec) * _NS + int(stamp.nanosec)
+
+
+def copy_header(header: Header) -> Header:
+    """An independent copy, so a published header cannot change under a later writer."""
+    return Header(stamp=Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec), frame_id=header.frame_id)

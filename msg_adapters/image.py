@@ -1,0 +1,224 @@
+"""sensor_msgs/Image and CompressedImage <-> numpy.
+
+Reading goes through one zero-copy view of ``msg.data`` (``np.frombuffer`` on the message's array.array),
+honouring ``step`` padding and ``is_bigendian``; only a colour conversion or a byte swap copies. Writing
+fills ``msg.data`` with one ``frombytes`` memcpy: assigning ``bytes`` through the generated property is the
+slow path that ROS users keep hitting (rosidl_python#156).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
+
+from .errors import MessageFieldError
+
+_IMG = "sensor_msgs/Image"
+_CIMG = "sensor_msgs/CompressedImage"
+
+
+class ImageFormatError(MessageFieldError):
+    """An Image or CompressedImage that cannot be converted; names the field and the value."""
+
+
+@dataclass(frozen=True)
+class _Spec:
+    channels: int  # values per pixel in the native array (2 for packed YUV 4:2:2)
+    depth: int  # bytes per value
+    to_rgb: int | None  # cv2 colour code to RGB, None when already RGB
+
+
+# OpenCV names Bayer patterns by the 2x2 block starting at (1, 1), ROS by the one at (0, 0):
+# ROS rggb is OpenCV BayerBG, and so on (cv_bridge uses the same table).
+_SPECS: dict[str, _Spec] = {
+    "rgb8": _Spec(3, 1, None),
+    "bgr8": _Spec(3, 1, cv2.COLOR_BGR2RGB),
+    "rgba8": _Spec(4, 1, cv2.COLOR_RGBA2RGB),
+    "bgra8": _Spec(4, 1, cv2.COLOR_BGRA2RGB),
+    "mono8": _Spec(1, 1, cv2.COLOR_GRAY2RGB),
+    "8UC1": _Spec(1, 1, cv2.COLOR_GRAY2RGB),
+    "rgb16": _Spec(3, 2, None),
+    "bgr16": _Spec(3, 2, cv2.COLOR_BGR2RGB),
+    "rgba16": _Spec(4, 2, cv2.COLOR_RGBA2RGB),
+    "bgra16": _Spec(4, 2, cv2.COLOR_BGRA2RGB),
+    "mono16": _Spec(1, 2, cv2.COLOR_GRAY2RGB),
+    "16UC1": _Spec(1, 2, cv2.COLOR_GRAY2RGB),
+    "bayer_rggb8": _Spec(1, 1, cv2.COLOR_BayerBG2RGB),
+    "bayer_bggr8": _Spec(1, 1, cv2.COLOR_BayerRG2RGB),
+    "bayer_gbrg8": _Spec(1, 1, cv2.COLOR_BayerGR2RGB),
+    "bayer_grbg8": _Spec(1, 1, cv2.COLOR_BayerGB2RGB),
+    "yuv422": _Spec(2, 1, cv2.COLOR_YUV2RGB_UYVY),  # UYVY byte order
+    "uyvy": _Spec(2, 1, cv2.COLOR_YUV2RGB_UYVY),
+    "yuv422_yuy2": _Spec(2, 1, cv2.COLOR_YUV2RGB_YUY2),  # YUYV byte order
+    "yuyv": _Spec(2, 1, cv2.COLOR_YUV2RGB_YUY2),
+}
+SUPPORTED_ENCODINGS: tuple[str, ...] = tuple(_SPECS)
+OUTPUT_ENCODINGS: tuple[str, ...] = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+_FROM_RGB = {"rgb8": None, "bgr8": cv2.COLOR_RGB2BGR, "rgba8": cv2.COLOR_RGB2RGBA, "bgra8": cv2.COLOR_RGB2BGRA,
+             "mono8": cv2.COLOR_RGB2GRAY}
+
+
+def _spec(encoding: str, message_type: str = _IMG) -> _Spec:
+    spec = _SPECS.get(encoding)
+    if spec is None:
+        raise ImageFormatError(message_type, "encoding", encoding, f"unsupported; supported: {', '.join(_SPECS)}")
+    return spec
+
+
+def _native_shape(spec: _Spec, height: int, width: int) -> tuple[int, ...]:
+    return (height, width) if spec.channels == 1 else (height, width, spec.channels)
+
+
+def image_to_array(msg: Image) -> np.ndarray:
+    """The pixels in the encoding's native layout: a view of ``msg.data`` unless a byte swap is needed.
+
+    Shapes: (H, W) for mono and Bayer, (H, W, 2) for packed YUV 4:2:2, (H, W, C) for colour;
+    uint8, or native-endian uint16 for 16-bit encodings.
+    """
+    spec = _spec(msg.encoding)
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height == 0:
+        raise ImageFormatError(_IMG, "height", height, "zero-size image")
+    if width == 0:
+        raise ImageFormatError(_IMG, "width", width, "zero-size image")
+    if spec.channels == 2 and width % 2:
+        raise ImageFormatError(_IMG, "width", width, f"{msg.encoding} packs pixel pairs, so width must be even")
+    row_bytes = width * spec.channels * spec.depth
+    if step < row_bytes:
+        raise ImageFormatError(_IMG, "step", step, f"shorter than width * bytes per pixel = {row_bytes}")
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    if buf.size < height * step:
+        raise ImageFormatError(_IMG, "data", f"{buf.size} bytes", f"shorter than height * step = {height * step}")
+    rows = buf[: height * step].reshape(height, step)[:, :row_bytes]
+    if spec.depth == 2:
+        wire = np.dtype(">u2" if msg.is_bigendian else "<u2")
+        rows = rows.view(wire)
+        if wire != np.dtype(np.uint16):
+            rows = rows.astype(np.uint16)
+    return rows.reshape(_native_shape(spec, height, width))
+
+
+def image_to_rgb(msg: Image) -> np.ndarray:
+    """A frame (H, W, 3) uint8 RGB, C-contiguous. For contiguous rgb8 it shares memory with ``msg.data``.
+
+    16-bit values map to 8 bits by the full-range scale 255/65535 (65535 -> 255, no per-frame stretch), so a
+    fixed sensor range keeps a fixed brightness from frame to frame.
+    """
+    spec = _spec(msg.encoding)
+    native = image_to_array(msg)
+    if spec.depth == 2:
+        native = cv2.convertScaleAbs(native, alpha=255.0 / 65535.0)
+    if spec.to_rgb is None:
+        return np.ascontiguousarray(native)
+    return cv2.cvtColor(np.ascontiguousarray(native), spec.to_rgb)
+
+
+def array_to_image(
+    array: np.ndarray, encoding: str, header: Header | None = None, step: int | None = None, is_bigendian: bool = False
+) -> Image:
+    """An Image from a native-layout array (see ``image_to_array``), with optional row padding and byte order."""
+    spec = _spec(encoding)
+    array = np.asarray(array)
+    dtype = np.uint8 if spec.depth == 1 else np.uint16
+    if array.dtype != dtype:
+        raise ImageFormatError(_IMG, "encoding", encoding, f"needs a {np.dtype(dtype).name} array, got {array.dtype}")
+    if array.ndim < 2 or array.shape[0] == 0 or array.shape[1] == 0:
+        raise ImageFormatError(_IMG, "height", array.shape, "zero-size or non-image array")
+    height, width = int(array.shape[0]), int(array.shape[1])
+    if array.shape != _native_shape(spec, height, width):
+        raise ImageFormatError(_IMG, "encoding", encoding, f"array shape {array.shape} does not match")
+    row_bytes = width * spec.channels * spec.depth
+    step = row_bytes if step is None else int(step)
+    if step < row_bytes:
+        raise ImageFormatError(_IMG, "step", step, f"shorter than width * bytes per pixel = {row_bytes}")
+    if spec.depth == 2:
+        array = array.astype(">u2" if is_bigendian else "<u2", copy=False)
+    flat = np.ascontiguousarray(array).reshape(height, row_bytes // spec.depth).view(np.uint8)
+    if step > row_bytes:
+        padded = np.zeros((height, step), dtype=np.uint8)
+        padded[:, :row_bytes] = flat
+        flat = padded
+    msg = Image(height=height, width=width, encoding=encoding, is_bigendian=int(bool(is_bigendian)), step=step)
+    if header is not None:
+        msg.header = header
+    msg.data.frombytes(memoryview(flat).cast("B"))
+    return msg
+
+
+def _check_frame(frame: np.ndarray) -> np.ndarray:
+    if not isinstance(frame, np.ndarray) or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+        shape = getattr(frame, "shape", None)
+        raise ImageFormatError(_IMG, "data", shape, "a frame must be an (H, W, 3) uint8 RGB array")
+    return frame
+
+
+def rgb_to_image(frame: np.ndarray, header: Header | None = None, encoding: str = "rgb8") -> Image:
+    """An Image of an RGB frame, converted to ``encoding`` (one of OUTPUT_ENCODINGS)."""
+    frame = _check_frame(frame)
+    if encoding not in _FROM_RGB:
+        raise ImageFormatError(_IMG, "encoding", encoding, f"cannot write; choose one of {', '.join(OUTPUT_ENCODINGS)}")
+    code = _FROM_RGB[encoding]
+    native = frame if code is None else cv2.cvtColor(frame, code)
+    return array_to_image(native, encoding, header)
+
+
+def _compressed_channel_order(fmt: str) -> str:
+    """image_transport writes '<source enc>; <jpeg|png> compressed <bgr8|rgb8|...>'; OpenCV decodes to BGR."""
+    tail = fmt.rsplit("compressed", 1)[-1].strip() if "compressed" in fmt else ""
+    return "rgb" if tail.startswith("rgb") else "bgr"
+
+
+def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
+    """A frame (H, W, 3) uint8 RGB from a JPEG or PNG CompressedImage (8 or 16 bit, grey, colour or alpha)."""
+    fmt = str(msg.format).strip().lower()
+    if "compresseddepth" in fmt:
+        raise ImageFormatError(_CIMG, "format", msg.format, "compressedDepth is not supported; send jpeg or png")
+    if fmt and not any(kind in fmt for kind in ("jpeg", "jpg", "png")):
+        raise ImageFormatError(_CIMG, "format", msg.format, "unsupported; supported: jpeg, png")
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if data.size == 0:
+        raise ImageFormatError(_CIMG, "data", "0 bytes", "empty")
+    decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if decoded is None or decoded.size == 0:
+        raise ImageFormatError(_CIMG, "data", f"{data.size} bytes", f"not a decodable {fmt or 'jpeg/png'} image")
+    if decoded.dtype == np.uint16:
+        decoded = cv2.convertScaleAbs(decoded, alpha=255.0 / 65535.0)
+    elif decoded.dtype != np.uint8:
+        raise ImageFormatError(_CIMG, "data", str(decoded.dtype), "only 8 and 16 bit images are supported")
+    if decoded.ndim == 2 or decoded.shape[2] == 1:
+        return cv2.cvtColor(decoded, cv2.COLOR_GRAY2RGB)
+    rgb_order = _compressed_channel_order(fmt) == "rgb"
+    if decoded.shape[2] == 4:
+        return cv2.cvtColor(decoded, cv2.COLOR_RGBA2RGB if rgb_order else cv2.COLOR_BGRA2RGB)
+    return np.ascontiguousarray(decoded) if rgb_order else cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+
+
+def rgb_to_compressed(frame: np.ndarray, header: Header | None = None, fmt: str = "jpeg",
+                      quality: int = 90) -> CompressedImage:
+    """A CompressedImage in image_transport's format string convention ('rgb8; jpeg compressed bgr8')."""
+    frame = _check_frame(frame)
+    kind = fmt.strip().lower()
+    if kind in ("jpeg", "jpg"):
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        kind = "jpeg"
+    elif kind == "png":
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    else:
+        raise ImageFormatError(_CIMG, "format", fmt, "cannot write; choose jpeg or png")
+    if not ok:
+        raise ImageFormatError(_CIMG, "data", frame.shape, f"OpenCV could not encode {kind}")
+    msg = CompressedImage(format=f"rgb8; {kind} compressed bgr8")
+    if header is not None:
+        msg.header = header
+    msg.data.frombytes(memoryview(buf).cast("B"))
+    return msg
+
+
+def frame_of(msg: Image | CompressedImage) -> np.ndarray:
+    """The RGB frame of either image message type, so callers need not branch on the topic type."""
+    if isinstance(msg, CompressedImage):
+        return compressed_to_rgb(msg)
+    return image_to_rgb(msg)
