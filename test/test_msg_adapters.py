@@ -221,3 +221,23 @@ def test_diagnostics_round_trip():
     assert status.values == {"dropped": "3", "enhancer": "true", "latency_ms": "12.3457"}
     with pytest.raises(MessageFieldError, match="level"):
         make_diagnostics(0, "n", "h", "fatal", "", {})
+
+
+def test_detections_carry_the_image_header_and_round_trip():
+    detections = pytest.importorskip("msg_adapters.detections")
+    header = make_header(1_234_567_890_123, "camera_optical")
+    msg = detections.make_detections(header, (10.0, 20.0, 30.0, 40.0), 0.75, "red car", "3")
+    assert stamp_ns(msg.header) == 1_234_567_890_123 and msg.header.frame_id == "camera_optical"
+    (det,) = msg.detections
+    assert stamp_ns(det.header) == stamp_ns(msg.header) and det.header is not msg.header
+    assert (det.bbox.center.position.x, det.bbox.center.position.y, det.bbox.size_x, det.bbox.size_y) == (
+        25.0, 40.0, 30.0, 40.0)
+    assert (det.results[0].hypothesis.class_id, det.results[0].hypothesis.score, det.id) == ("red car", 0.75, "3")
+    assert detections.detections_to_tracks(msg) == [
+        detections.TrackedBox((10.0, 20.0, 30.0, 40.0), 0.75, "red car", "3")]
+    empty = detections.make_detections(header, None)
+    assert empty.detections == [] and stamp_ns(empty.header) == 1_234_567_890_123
+    with pytest.raises(MessageFieldError, match="score"):
+        detections.make_detection(header, (0, 0, 1, 1), float("nan"), "", "")
+    with pytest.raises(MessageFieldError, match="size_x"):
+        detections.make_detection(header, (0, 0, -1, 1), 0.5, "", "")
