@@ -1,0 +1,54 @@
+"""The lost-target rule: N consecutive low scores mean lost, one good score means found again."""
+from __future__ import annotations
+
+import enum
+
+
+class TrackState(str, enum.Enum):
+    """What the tracker is doing; a ``str`` so it prints, logs and compares as ``"tracking"`` etc."""
+
+    IDLE = "idle"
+    TRACKING = "tracking"
+    LOST = "lost"
+    # The contract (docs/ARCHITECTURE.md) spells the members in lower case; both spellings work.
+    idle = "idle"
+    tracking = "tracking"
+    lost = "lost"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+class LostMonitor:
+    """Counts consecutive frames with ``score < score_threshold`` and derives the state from the count.
+
+    The Prometheus rule (``siam_rpn.py``: lost after N low frames) with thresholds as parameters; recovery
+    needs one frame at or above the threshold.
+    """
+
+    def __init__(self, score_threshold: float, lost_frames: int) -> None:
+        self.score_threshold = score_threshold
+        self.lost_frames = lost_frames
+        self.state = TrackState.IDLE
+        self.low_score_frames = 0
+
+    def start(self) -> None:
+        self.state = TrackState.TRACKING
+        self.low_score_frames = 0
+
+    def stop(self) -> None:
+        self.state = TrackState.IDLE
+        self.low_score_frames = 0
+
+    def observe(self, score: float) -> TrackState:
+        """Feed one frame's score; returns the new state."""
+        if self.state is TrackState.IDLE:
+            raise RuntimeError("LostMonitor.observe called before start()")
+        if score >= self.score_threshold:
+            self.low_score_frames = 0
+            self.state = TrackState.TRACKING
+        else:
+            self.low_score_frames += 1
+            if self.low_score_frames >= self.lost_frames:
+                self.state = TrackState.LOST
+        return self.state

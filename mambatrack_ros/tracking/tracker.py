@@ -1,0 +1,377 @@
+"""The single-object tracking loop around MambaTrack: crops, enhancer gating, network, lost/recover.
+
+OSTrack's test-time procedure (``lib/test/tracker/ostrack.py``): the template is cropped once at
+initialisation (2x the target side, resized to 128), every frame a search crop (4x, resized to 256) is
+taken around the previous box, the score map is multiplied by a cosine window, the peak is decoded,
+mapped back to frame pixels and clipped. On top of that, what a robot needs: an explicit lost state with a
+wider search, a per-frame enhancer decision, a cached language feature, validation and stage timings.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from mambatrack_ros.tracking.crops import Box, clip_box, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
+from mambatrack_ros.tracking.response import decode_response, hann2d
+from mambatrack_ros.tracking.state import LostMonitor, TrackState
+
+__all__ = ["TrackerConfig", "TrackResult", "TrackState", "Tracker", "resolve_device", "validate_frame"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackerConfig:
+    """Everything that tunes the tracker; validated on construction (a ValueError names the field).
+
+    Strings rather than None for "unset", so every field maps onto a ROS parameter.
+    """
+
+    checkpoint: str = "tiny"
+    """A preset name (resolves to the committed ``mambatrack_ros/weights/<name>.pt``) or a file path."""
+    preset: str = ""
+    """When set, the checkpoint must hold this preset (``load_checkpoint(expect_preset=...)``)."""
+    device: str = "auto"
+    """``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
+    enhance_mode: str = "auto"
+    """``auto`` (enhance when the search crop is darker than ``enhance_threshold``), ``always``, ``never``."""
+    enhance_threshold: float = 0.25
+    """Mean RGB brightness of the crop, in [0, 1], below which ``auto`` runs the enhancer (0.25 = 64/255)."""
+    score_threshold: float = 0.3
+    """Confidence below which a frame counts as a miss."""
+    lost_frames: int = 5
+    """Consecutive misses after which the state is ``lost``."""
+    template_factor: float = 2.0
+    search_factor: float = 4.0
+    lost_search_factor: float = 6.0
+    """Search factor while lost, around the last confident box, with no cosine window."""
+    min_box_size: float = 10.0
+    """Smallest box side in pixels after clipping (OSTrack's clip margin)."""
+
+    def __post_init__(self) -> None:
+        for name in ("checkpoint", "preset", "device", "enhance_mode"):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f"TrackerConfig.{name} must be a string, got {getattr(self, name)!r}")
+        if not self.checkpoint:
+            raise ValueError("TrackerConfig.checkpoint must name a preset or a file, got ''")
+        _check_device_name(self.device)
+        try:
+            object.__setattr__(self, "enhance_mode", EnhanceMode(self.enhance_mode))
+        except ValueError:
+            choices = ", ".join(m.value for m in EnhanceMode)
+            raise ValueError(f"TrackerConfig.enhance_mode must be one of {choices}, got {self.enhance_mode!r}")
+        _check_number(self, "enhance_threshold", 0.0, 1.0)
+        _check_number(self, "score_threshold", 0.0, 1.0)
+        if isinstance(self.lost_frames, bool) or not isinstance(self.lost_frames, int) or self.lost_frames < 1:
+            raise ValueError(f"TrackerConfig.lost_frames must be an integer >= 1, got {self.lost_frames!r}")
+        for name in ("template_factor", "search_factor", "lost_search_factor", "min_box_size"):
+            _check_number(self, name, 0.0, math.inf, low_inclusive=False)
+        if self.lost_search_factor < self.search_factor:
+            raise ValueError(
+                f"TrackerConfig.lost_search_factor ({self.lost_search_factor}) must be at least "
+                f"search_factor ({self.search_factor}): the search widens while lost"
+            )
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> TrackerConfig:
+        """Build from a mapping (e.g. ROS parameters); an unknown key is a ValueError naming it."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown TrackerConfig field(s) {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: (str(v) if isinstance(v, EnhanceMode) else v)
+                for f, v in ((f, getattr(self, f.name)) for f in dataclasses.fields(self))}
+
+    def replace(self, **changes: Any) -> TrackerConfig:
+        """A copy with ``changes`` applied and validated again."""
+        return dataclasses.replace(self, **changes)
+
+
+def _check_number(config: TrackerConfig, name: str, low: float, high: float, low_inclusive: bool = True) -> None:
+    value = getattr(config, name)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        raise ValueError(f"TrackerConfig.{name} must be a number, got {value!r}")
+    above = value >= low if low_inclusive else value > low
+    if not (above and value <= high and math.isfinite(value)):
+        bound = "[" if low_inclusive else "("
+        raise ValueError(f"TrackerConfig.{name} must be in {bound}{low}, {high}], got {value!r}")
+
+
+def _check_device_name(device: str) -> None:
+    if device in ("auto", "cpu", "cuda"):
+        return
+    if device.startswith("cuda:") and device[5:].isdigit():
+        return
+    raise ValueError(f"TrackerConfig.device must be auto, cpu, cuda or cuda:N, got {device!r}")
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` picks CUDA when present; an explicit CUDA request without CUDA is an error, not a fallback."""
+    _check_device_name(device)
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device {device!r} requested but CUDA is not available (torch {torch.__version__})")
+    return torch.device(device)
+
+
+def validate_frame(frame: Any, name: str = "frame") -> np.ndarray:
+    """Check the frame contract (``(H, W, 3)`` uint8 RGB); a ValueError names what is wrong."""
+    if not isinstance(frame, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array (H, W, 3) uint8 RGB, got {type(frame).__name__}")
+    if frame.dtype != np.uint8:
+        raise ValueError(f"{name} must have dtype uint8, got {frame.dtype}")
+    if frame.ndim != 3 or frame.shape[2] != 3:
+        raise ValueError(f"{name} must have shape (H, W, 3), got {frame.shape}")
+    if frame.shape[0] < 1 or frame.shape[1] < 1:
+        raise ValueError(f"{name} must not be empty, got shape {frame.shape}")
+    return frame
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackResult:
+    """One frame's outcome. ``box`` is in frame pixels; while lost it is the last confident box."""
+
+    box: Box
+    score: float
+    state: TrackState
+    enhanced: bool
+    enhanced_crop: np.ndarray | None
+    """The search crop the network saw (enhanced or plain), RGB uint8; only when asked for."""
+    timings_ms: dict[str, float]
+    """``crop``, ``enhance``, ``network``, ``post`` and ``total`` in milliseconds."""
+    brightness: float = math.nan
+    """Mean brightness of the search crop in [0, 1] that the enhancer decision used."""
+    low_score_frames: int = 0
+    """Consecutive frames below ``score_threshold`` so far."""
+
+
+class Tracker:
+    """MambaTrack single-object tracker. Thread-safe: every public method holds one lock.
+
+    ``model`` injects an already built network (training-time validation, tests); otherwise the
+    checkpoint is loaded. The tracker moves the model to its device and puts it in eval mode.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None, model: torch.nn.Module | None = None) -> None:
+        self._lock = threading.RLock()
+        self._config = config if config is not None else TrackerConfig()
+        self._device = resolve_device(self._config.device)
+        self._model = self._prepare_model(self._config, model)
+        self._monitor = LostMonitor(self._config.score_threshold, self._config.lost_frames)
+        self._windows: dict[int, torch.Tensor] = {}
+        self._prompt = ""
+        self._text_feat: torch.Tensor | None = None
+        self._template_crop: np.ndarray | None = None
+        self._templates: dict[bool, torch.Tensor] = {}  # keyed by "enhanced"
+        self._box: Box | None = None
+        self._confident_box: Box | None = None
+
+    # --- public API -------------------------------------------------------------------------------------
+
+    @property
+    def config(self) -> TrackerConfig:
+        return self._config
+
+    @property
+    def device(self) -> str:
+        return str(self._device)
+
+    @property
+    def model(self) -> torch.nn.Module:
+        return self._model
+
+    @property
+    def state(self) -> TrackState:
+        return self._monitor.state
+
+    @property
+    def prompt(self) -> str:
+        return self._prompt
+
+    def initialize(self, frame: np.ndarray, box: Box, prompt: str | None = None) -> TrackResult:
+        """Start (or restart) on ``box`` in ``frame``. ``prompt=None`` keeps the current prompt, ``""`` clears it.
+
+        Returns the result for this frame (the given box, score 1).
+        """
+        with self._lock, torch.inference_mode():
+            start = time.perf_counter()
+            frame = validate_frame(frame)
+            box = _check_in_frame(validate_box(box), frame.shape[0], frame.shape[1])
+            if prompt is not None:
+                self._set_prompt(prompt)
+            cfg = self._config
+            crop, _, pad_mask = sample_target(frame, box, cfg.template_factor, self._model.config.template_size)
+            brightness = crop_brightness(crop, pad_mask)
+            enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
+            self._template_crop = crop
+            self._templates = {False: self._to_tensor(crop)}
+            if cfg.enhance_mode is not EnhanceMode.NEVER:
+                self._template(True)  # enhanced once here, not on the first dark frame
+            self._box = self._confident_box = box
+            self._monitor.start()
+            total = (time.perf_counter() - start) * 1e3
+            return TrackResult(box=clip_box(box, frame.shape[0], frame.shape[1], cfg.min_box_size), score=1.0,
+                               state=self._monitor.state, enhanced=enhanced, enhanced_crop=None,
+                               timings_ms={"total": total}, brightness=brightness)
+
+    def set_prompt(self, prompt: str) -> None:
+        """Change the language prompt: encoded once here, reused every frame; the template is kept."""
+        with self._lock, torch.inference_mode():
+            self._set_prompt(prompt)
+
+    def update(self, frame: np.ndarray, want_enhanced: bool = False) -> TrackResult:
+        """Track one frame. ``want_enhanced`` also returns the search crop the network saw (RGB uint8)."""
+        with self._lock, torch.inference_mode():
+            if self._monitor.state is TrackState.IDLE or self._box is None or self._confident_box is None:
+                raise RuntimeError("Tracker.update called before initialize (state is idle)")
+            t0 = time.perf_counter()
+            frame = validate_frame(frame)
+            height, width = frame.shape[:2]
+            cfg, size = self._config, self._model.config.search_size
+            lost = self._monitor.state is TrackState.LOST
+            source = self._confident_box if lost else self._box
+            factor = cfg.lost_search_factor if lost else cfg.search_factor
+            crop, resize_factor, pad_mask = sample_target(frame, source, factor, size)
+            brightness = crop_brightness(crop, pad_mask)
+            enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
+            search = self._to_tensor(crop)
+            t1 = time.perf_counter()
+            if enhanced:
+                search = self._model.enhance(search)
+            template = self._template(enhanced)
+            self._sync()
+            t2 = time.perf_counter()
+            out = self._model(template, search, self._text_feat)
+            self._sync()
+            t3 = time.perf_counter()
+            score_map = out["score_map"]
+            window = None if lost else self._window(score_map.shape[-1])
+            (cx, cy, w, h), score = decode_response(score_map, out["size_map"], out["offset_map"], window)
+            crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
+            predicted = clip_box(map_box_back(crop_box, source, resize_factor, size), height, width,
+                                 cfg.min_box_size)
+            state = self._monitor.observe(score)
+            if score >= cfg.score_threshold:
+                self._confident_box = predicted
+            self._box = predicted if state is TrackState.TRACKING else self._confident_box
+            enhanced_crop = None
+            if want_enhanced:
+                enhanced_crop = _to_uint8_image(search) if enhanced else crop
+            t4 = time.perf_counter()
+            timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3,
+                       "post": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+            return TrackResult(box=self._box, score=score, state=state, enhanced=enhanced,
+                               enhanced_crop=enhanced_crop, timings_ms=timings, brightness=brightness,
+                               low_score_frames=self._monitor.low_score_frames)
+
+    def reset(self) -> None:
+        """Back to ``idle``: template and boxes dropped; the prompt is kept for the next start."""
+        with self._lock:
+            self._monitor.stop()
+            self._template_crop = None
+            self._templates = {}
+            self._box = self._confident_box = None
+
+    def reconfigure(self, config: TrackerConfig) -> None:
+        """Apply a new configuration without losing the track where possible.
+
+        Thresholds, modes and factors apply from the next frame (``template_factor`` from the next start).
+        A new checkpoint, preset or device loads or moves the network, then rebuilds the template tensors
+        and the language feature for it. A checkpoint that fails to load changes nothing.
+        """
+        with self._lock, torch.inference_mode():
+            old = self._config
+            device = resolve_device(config.device)
+            if (config.checkpoint, config.preset) != (old.checkpoint, old.preset):
+                model = self._load(config, device)
+            elif device != self._device:
+                model = self._model.to(device)
+            else:
+                model = self._model
+            changed = model is not self._model or device != self._device
+            self._config, self._device, self._model = config, device, model
+            self._monitor.score_threshold = config.score_threshold
+            self._monitor.lost_frames = config.lost_frames
+            if changed:
+                self._windows = {}
+                self._text_feat = self._encode(self._prompt)
+                if self._template_crop is not None:
+                    self._templates = {False: self._to_tensor(self._template_crop)}
+                    if config.enhance_mode is not EnhanceMode.NEVER:
+                        self._template(True)
+
+    # --- internals ----------------------------------------------------------------------------------------
+
+    def _prepare_model(self, config: TrackerConfig, model: torch.nn.Module | None) -> torch.nn.Module:
+        if model is None:
+            return self._load(config, self._device)
+        return model.to(self._device).eval()
+
+    @staticmethod
+    def _load(config: TrackerConfig, device: torch.device) -> torch.nn.Module:
+        from mambatrack_ros.model.checkpoint import load_checkpoint
+
+        model = load_checkpoint(config.checkpoint, device=str(device), expect_preset=config.preset or None)
+        return model.to(device).eval()
+
+    def _set_prompt(self, prompt: str) -> None:
+        if not isinstance(prompt, str):
+            raise ValueError(f"prompt must be a string, got {type(prompt).__name__}")
+        prompt = prompt.strip()
+        if prompt == self._prompt:
+            return
+        self._text_feat = self._encode(prompt)
+        self._prompt = prompt
+
+    def _encode(self, prompt: str) -> torch.Tensor | None:
+        """The language feature H_t for ``prompt``; None (no language branch) for an empty prompt."""
+        if not prompt:
+            return None
+        return self._model.encode_prompt(prompt, self._device)
+
+    def _template(self, enhanced: bool) -> torch.Tensor:
+        """The template in the same domain as the search crop: enhanced search, enhanced template."""
+        if enhanced not in self._templates:
+            self._templates[enhanced] = self._model.enhance(self._templates[False])
+        return self._templates[enhanced]
+
+    def _to_tensor(self, crop: np.ndarray) -> torch.Tensor:
+        """RGB uint8 HWC -> ``[1, 3, H, W]`` float in [0, 1] on the device (uint8 crosses the bus, not float)."""
+        tensor = torch.from_numpy(np.ascontiguousarray(crop)).to(self._device, non_blocking=True)
+        return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+
+    def _window(self, size: int) -> torch.Tensor:
+        if size not in self._windows:
+            self._windows[size] = hann2d(size, self._device)
+        return self._windows[size]
+
+    def _sync(self) -> None:
+        """Make stage timings honest on CUDA, where kernels run asynchronously."""
+        if self._device.type == "cuda":
+            torch.cuda.synchronize(self._device)
+
+
+def _check_in_frame(box: Box, height: int, width: int) -> Box:
+    x, y, w, h = box
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        raise ValueError(f"box {box} lies outside the {width}x{height} frame")
+    return box
+
+
+def _to_uint8_image(tensor: torch.Tensor) -> np.ndarray:
+    """``[1, 3, H, W]`` in [0, 1] -> ``(H, W, 3)`` RGB uint8."""
+    image = tensor[0].clamp(0.0, 1.0).mul(255.0).round_().to(torch.uint8)
+    return np.ascontiguousarray(image.permute(1, 2, 0).cpu().numpy())
