@@ -1,0 +1,144 @@
+"""Dataset loaders on small fixture folders in every supported layout."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mambatrack_ros.datasets.sequences import (
+    DARK_ATTRIBUTES, NAT_ATTRIBUTES, LayoutError, detect_layout, load_dataset, load_sequence, read_boxes)
+
+BOXES = [[1, 2, 3, 4], [2, 3, 3, 4], [3.5, 4, 3, 4]]
+
+
+def _frames(folder: Path, n: int = 3, digits: int = 5) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        img = np.full((8, 10, 3), (10 * i, 100, 200), np.uint8)  # BGR on disk
+        cv2.imwrite(str(folder / f"{i + 1:0{digits}d}.jpg"), img)
+
+
+def _boxes(path: Path, sep: str = ",", eol: str = "\n", rows=BOXES) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes("".join(sep.join(str(v) for v in r) + eol for r in rows).encode())
+
+
+def test_dark_layout_with_attributes(tmp_path: Path) -> None:
+    root = tmp_path / "UAVDark135"
+    for name in ("car1", "bike2"):
+        _frames(root / "data_seq" / name)
+        _boxes(root / "anno" / f"{name}.txt")
+    (root / "anno" / "att").mkdir()
+    (root / "anno" / "att" / "car1.txt").write_text("1,0,0,1,0\n")
+    assert detect_layout(root) == "dark"
+    seqs = load_dataset(root)
+    assert [s.name for s in seqs] == ["bike2", "car1"]
+    car = seqs[1]
+    assert car.dataset == "UAVDark135" and len(car) == 3 and car.gt.shape == (3, 4)
+    assert car.attributes == dict(zip(DARK_ATTRIBUTES, [True, False, False, True, False]))
+    assert seqs[0].attributes == {}
+    frame = car.read_frame(0)
+    assert frame.shape == (8, 10, 3) and frame.dtype == np.uint8
+    assert frame[0, 0, 0] > 150 and frame[0, 0, 2] < 50  # RGB, not BGR
+
+
+def test_nested_nat2021_folder_and_nat_scheme(tmp_path: Path) -> None:
+    root = tmp_path / "NAT2021-L"
+    _frames(root / "NAT2021" / "data_seq" / "L0001")
+    _boxes(root / "NAT2021" / "anno" / "L0001.txt")
+    (root / "NAT2021" / "att").mkdir()
+    (root / "NAT2021" / "att" / "L0001.txt").write_text(",".join(["0"] * 11 + ["1"]))
+    (seq,) = load_dataset(root)
+    assert seq.attributes["Viewpoint_change"] and sum(seq.attributes.values()) == 1
+    assert list(seq.attributes) == list(NAT_ATTRIBUTES)
+
+
+def test_mmot_layout_reads_language_and_attributes(tmp_path: Path) -> None:
+    root = tmp_path / "NAT2021"
+    seq_dir = root / "0001"
+    _frames(seq_dir / "imgs")
+    _boxes(seq_dir / "groundtruth_rect.txt")
+    (seq_dir / "language.txt").write_text("the white car on the left\n")
+    (seq_dir / "attributes.txt").write_text("1,0,0,0,0,0,1,0,0,0,0,0\n")
+    assert detect_layout(root) == "mmot"
+    (seq,) = load_dataset(root)
+    assert seq.language == "the white car on the left"
+    assert seq.attributes["Aspect_ratio_change"] and seq.attributes["Low_ambient_intensity"]
+
+
+def test_otb_layout_with_crlf_tabs_and_fractions(tmp_path: Path) -> None:
+    root = tmp_path / "mine"
+    _frames(root / "a" / "img", digits=4)
+    _boxes(root / "a" / "groundtruth_rect.txt", sep="\t", eol="\r\n")
+    _frames(root / "b" / "img")
+    _boxes(root / "b" / "groundtruth_rect.txt")
+    assert detect_layout(root) == "otb"
+    seqs = load_dataset(root)
+    np.testing.assert_array_equal(seqs[0].gt, BOXES)
+    assert seqs[1].init_box == (1.0, 2.0, 3.0, 4.0) and seqs[0].language == ""
+    # A single sequence folder is a dataset of one.
+    assert [s.name for s in load_dataset(root / "a")] == ["a"]
+
+
+def test_got10k_split_with_absence_and_test_split_single_row(tmp_path: Path) -> None:
+    root = tmp_path / "val"
+    for name in ("GOT-10k_Val_000002", "GOT-10k_Val_000001"):
+        _frames(root / name, digits=8)
+        _boxes(root / name / "groundtruth.txt")
+        (root / name / "absence.label").write_text("0\n1\n0\n")
+    (root / "list.txt").write_text("GOT-10k_Val_000002\nGOT-10k_Val_000001\n")
+    assert detect_layout(root) == "got10k"
+    seqs = load_dataset(root)
+    assert [s.name for s in seqs] == ["GOT-10k_Val_000002", "GOT-10k_Val_000001"]  # list.txt order
+    assert np.isnan(seqs[0].gt[1]).all() and not np.isnan(seqs[0].gt[0]).any()
+    test_seq = tmp_path / "test" / "GOT-10k_Test_000001"
+    _frames(test_seq, digits=8)
+    _boxes(test_seq / "groundtruth.txt", rows=BOXES[:1])
+    seq = load_sequence(test_seq)
+    assert not seq.has_full_gt and seq.init_box == (1.0, 2.0, 3.0, 4.0)
+
+
+def test_lasot_layout_with_testing_set(tmp_path: Path) -> None:
+    root = tmp_path / "LaSOT"
+    for name in ("airplane-1", "airplane-2"):
+        _frames(root / "airplane" / name / "img", digits=8)
+        _boxes(root / "airplane" / name / "groundtruth.txt")
+        (root / "airplane" / name / "nlp.txt").write_text(f"plane {name}")
+    assert detect_layout(root) == "lasot"
+    assert len(load_dataset(root)) == 2
+    (root / "testing_set.txt").write_text("airplane-2\n")
+    (seq,) = load_dataset(root)
+    assert seq.name == "airplane-2" and seq.language == "plane airplane-2"
+
+
+def test_unknown_layout_says_what_was_expected(tmp_path: Path) -> None:
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.md").write_text("x")
+    with pytest.raises(LayoutError, match="unknown dataset layout. Expected one of: data_seq"):
+        load_dataset(tmp_path)
+
+
+def test_frame_and_box_count_mismatch_is_an_error(tmp_path: Path) -> None:
+    _frames(tmp_path / "s" / "img", n=2)
+    _boxes(tmp_path / "s" / "groundtruth_rect.txt")
+    with pytest.raises(LayoutError, match="2 frames but 3 ground-truth rows"):
+        load_sequence(tmp_path / "s")
+
+
+def test_malformed_box_line_names_file_and_line(tmp_path: Path) -> None:
+    path = tmp_path / "gt.txt"
+    path.write_text("1,2,3,4\n1,2,x,4\n")
+    with pytest.raises(LayoutError, match=r"gt.txt:2: expected 4 numbers"):
+        read_boxes(path)
+    path.write_text("1,2,3\n")
+    with pytest.raises(LayoutError, match="got 3"):
+        read_boxes(path)
+    path.write_text("NaN,NaN,NaN,NaN\n\n4,5,6,7\n")
+    assert np.isnan(read_boxes(path)[0]).all() and len(read_boxes(path)) == 2
+
+
+def test_shared_tracking_folder_loads(shared_data: Path) -> None:
+    seqs = load_dataset(shared_data / "tracking")
+    by_name = {s.name: s for s in seqs}
+    assert len(by_name["otb_Crossing"]) == 120 and by_name["otb_Crossing"].has_full_gt
+    assert by_name["dtb70_Surfing06"].gt[1, 0] == 722.5
