@@ -22,7 +22,6 @@ setup(
     maintainer_email="mambatrack-ros@example.invalid",
     description="MambaTrack night UAV single-object tracker as a ROS 2 Jazzy node",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={
         "console_scripts": [
             "mambatrack_node = mambatrack_ros.node.__main__:main",

@@ -2,18 +2,24 @@
 # Builds interfaces/vision_msgs with ament_cmake + rosidl from the ROS 2 PyPI wheels and installs it into
 # the virtual environment of PYTHON (default .venv/bin/python). Does nothing where vision_msgs already
 # imports (a sourced ROS install, or an earlier build), so a real vision_msgs is never shadowed.
+# Usage: tools/build_vision_msgs.sh [--rebuild]     (PYTHON, BUILD_DIR override the defaults)
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-PYTHON="${PYTHON:-$REPO/.venv/bin/python}"
+PYTHON="$(command -v "${PYTHON:-$REPO/.venv/bin/python}")" || { echo "error: python '${PYTHON:-}' not found" >&2; exit 1; }
+case "$PYTHON" in /*) ;; *) PYTHON="$PWD/$PYTHON" ;; esac  # absolute for CMake, symlink kept (it is the venv)
 BUILD_DIR="${BUILD_DIR:-$REPO/build/vision_msgs}"
 
-if "$PYTHON" -c "import vision_msgs.msg" 2>/dev/null; then
-  echo "vision_msgs already importable from $PYTHON; nothing to build"
-  exit 0
-fi
-
 PREFIX="$("$PYTHON" -c 'import sys; print(sys.prefix)')"
+
+# --rebuild (the Makefile passes it when the .msg sources changed) rebuilds our own copy in this venv,
+# never one that comes from a ROS install.
+if FOUND="$("$PYTHON" -c "import vision_msgs.msg, os; print(os.path.realpath(vision_msgs.__file__))" 2>/dev/null)"; then
+  if [ "${1:-}" != "--rebuild" ] || [[ "$FOUND" != "$(realpath "$PREFIX")"/* ]]; then
+    echo "vision_msgs already importable ($FOUND); nothing to build"
+    exit 0
+  fi
+fi
 if [ "$PREFIX" = "$("$PYTHON" -c 'import sys; print(sys.base_prefix)')" ]; then
   echo "error: $PYTHON is not a virtual environment; refusing to install vision_msgs into $PREFIX" >&2
   exit 1

@@ -1,0 +1,80 @@
+# mambatrack_ros: `make test` and `make demo` set everything up on first use (a .venv with the ROS 2 wheels,
+# vision_msgs built into it, the package in editable mode, the compiled scan kernel), then do their job.
+# Later runs find the stamps under .venv/.stamps and go straight to the job.
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3
+VENV   := $(CURDIR)/.venv
+VPY    := $(VENV)/bin/python
+STAMPS := $(VENV)/.stamps
+PYTEST_ARGS ?=
+
+# DDS stays on this machine, with the shared-memory profile (1 MB camera frames otherwise go over UDP).
+# A random domain per make run, unless you set one (e.g. `make demo ROS_DOMAIN_ID=0` to watch it).
+ifeq ($(origin ROS_DOMAIN_ID),undefined)
+ROS_DOMAIN_ID := $(shell shuf -i 1-101 -n 1)
+endif
+export ROS_DOMAIN_ID
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/params/fastdds.xml
+export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+
+VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \
+                   interfaces/vision_msgs/package.xml tools/build_vision_msgs.sh tools/wheel_include_fix.cmake
+FAST_SCAN_SRC   := $(wildcard mambatrack_ros/model/selective_scan.py mambatrack_ros/model/csrc/*.cpp)
+
+.PHONY: help test demo venv vision_msgs fast_scan shm-clean clean distclean
+
+help:
+	@echo "make test         set up .venv if needed, then run the test suite (PYTEST_ARGS=... to narrow it)"
+	@echo "make demo         set up .venv if needed, then run the embedded demo (mambatrack-demo)"
+	@echo "make venv         only the set-up: .venv, vision_msgs, package, scan kernel"
+	@echo "make vision_msgs  build vision_msgs into .venv unless it already imports"
+	@echo "make shm-clean    remove Fast DDS shared-memory files left by crashed processes"
+	@echo "make clean        remove build/ and the set-up stamps (keeps .venv)"
+	@echo "make distclean    clean, and delete .venv"
+
+test: venv
+	$(VENV)/bin/pytest $(PYTEST_ARGS)
+
+demo: venv
+	@$(VPY) -c "import importlib.util as u, sys; sys.exit(u.find_spec('mambatrack_ros.bag.demo') is None)" || \
+	  { echo "make demo: mambatrack_ros.bag.demo is not in this checkout yet (issue 5), nothing to run" >&2; exit 1; }
+	$(VENV)/bin/mambatrack-demo
+
+venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs $(STAMPS)/fast_scan
+
+vision_msgs: $(STAMPS)/vision_msgs
+
+fast_scan: $(STAMPS)/fast_scan
+
+$(STAMPS)/deps: requirements.txt
+	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
+	$(VPY) -m pip install -q -r requirements.txt
+	@mkdir -p $(@D) && touch $@
+
+$(STAMPS)/package: setup.py setup.cfg package.xml $(STAMPS)/deps
+	$(VPY) -m pip install -q --no-deps -e .
+	@touch $@
+
+# --rebuild only when the stamp exists, i.e. the interface sources changed since the last build.
+$(STAMPS)/vision_msgs: $(VISION_MSGS_SRC) $(STAMPS)/deps
+	PYTHON=$(VPY) tools/build_vision_msgs.sh $(if $(wildcard $@),--rebuild)
+	@touch $@
+
+# Pre-builds the JIT selective-scan kernel once, where the model offers build_fast_scan().
+$(STAMPS)/fast_scan: $(FAST_SCAN_SRC) $(STAMPS)/package
+	$(VPY) -c "from mambatrack_ros.model import selective_scan as s; b = getattr(s, 'build_fast_scan', None); b and b()"
+	@touch $@
+
+shm-clean:
+	$(VENV)/bin/fastdds shm clean
+
+clean:
+	rm -rf build $(STAMPS)
+
+distclean: clean
+	rm -rf $(VENV)

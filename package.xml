@@ -1,0 +1,30 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>mambatrack_ros</name>
+  <version>0.1.0</version>
+  <description>
+    MambaTrack (dual-enhancement night UAV single-object tracking: low-light image enhancement plus a
+    language prompt) as a ROS 2 node, with rosbag replay, OPE evaluation and training tools.
+  </description>
+  <maintainer email="mambatrack-ros@example.invalid">mambatrack_ros developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>vision_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- Optional: the `tokenizers` pip package (real GPT-NeoX tokenizer); without it a built-in one is used. -->
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
