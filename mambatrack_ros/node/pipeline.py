@@ -1,0 +1,174 @@
+"""The per-frame work of the node, shared with the synchronous bag replay so both give the same outputs.
+
+No threads and no rclpy node here: messages in, messages out. ``process`` decodes the image, starts the
+track on a pending ROI or updates it, and builds the Detection2DArray (header copied from the image) and,
+when asked, the enhanced crop and the debug picture with the same header.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from sensor_msgs.msg import CompressedImage, Image
+from vision_msgs.msg import Detection2DArray
+
+from mambatrack_ros.node.overlay import draw_overlay
+from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
+from msg_adapters import frame_of, rgb_to_image, stamp_ns
+from msg_adapters.detections import make_detections
+
+log = logging.getLogger(__name__)
+
+Box = tuple[float, float, float, float]
+DEFAULT_MAX_PROMPT_CHARS = 1000
+
+
+class InputError(ValueError):
+    """A prompt or ROI that is refused; the text says which input and why, and the track goes on unchanged."""
+
+
+def check_prompt(text: str, max_chars: int = DEFAULT_MAX_PROMPT_CHARS) -> str:
+    """The prompt, stripped; empty, over-long or non-printable prompts are refused rather than guessed at."""
+    if not isinstance(text, str):
+        raise InputError(f"prompt must be a string, got {type(text).__name__}")
+    stripped = " ".join(text.split())
+    if not stripped:
+        raise InputError(f"prompt is empty ({len(text)} characters of whitespace); keeping the current prompt")
+    if len(stripped) > max_chars:
+        raise InputError(f"prompt has {len(stripped)} characters, more than max_prompt_length={max_chars}; "
+                         "keeping the current prompt")
+    if not stripped.isprintable():
+        raise InputError("prompt contains control characters; keeping the current prompt")
+    return stripped
+
+
+def check_box(box: Box, what: str = "ROI") -> Box:
+    """A finite box with positive size (x, y, w, h); its position is checked against the next frame."""
+    values = tuple(float(v) for v in box)
+    if len(values) != 4:
+        raise InputError(f"{what} needs 4 values (x, y, w, h), got {len(values)}")
+    if not all(math.isfinite(v) for v in values):
+        raise InputError(f"{what} {values} has a non-finite value")
+    if values[2] <= 0 or values[3] <= 0:
+        raise InputError(f"{what} {values} needs width and height > 0")
+    return values  # type: ignore[return-value]
+
+
+def fit_box(box: Box, width: int, height: int) -> Box | None:
+    """The part of ``box`` inside a width x height frame, or None when they do not overlap."""
+    x, y, w, h = box
+    x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
+    if x1 - x0 < 1.0 or y1 - y0 < 1.0:
+        return None
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
+@dataclass(frozen=True)
+class PipelineOutput:
+    detections: Detection2DArray
+    enhanced: Image | None
+    debug: Image | None
+    result: TrackResult | None
+    """None while not started (idle)."""
+    stamp_ns: int
+    track_id: str
+    started: bool
+    """This frame (re)started the track from a ROI."""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    """``decode``, ``track`` and ``outputs`` in milliseconds."""
+
+
+class TrackingPipeline:
+    """Tracker plus message conversion. Not thread-safe: one caller (the node's worker, or the replay loop)."""
+
+    def __init__(self, tracker_config: TrackerConfig, initial_box: Box | None = None, prompt: str = "",
+                 max_prompt_chars: int = DEFAULT_MAX_PROMPT_CHARS, tracker: Tracker | None = None) -> None:
+        self.tracker = tracker if tracker is not None else Tracker(tracker_config)
+        self.max_prompt_chars = max_prompt_chars
+        self._pending_box: Box | None = None if initial_box is None else check_box(initial_box, "initial ROI")
+        self._serial = 0
+        if prompt:
+            self.on_prompt(prompt)
+
+    @property
+    def track_id(self) -> str:
+        """Changes at every (re)start, so consumers can tell one track from the next; '' before the first."""
+        return str(self._serial) if self._serial else ""
+
+    @property
+    def prompt(self) -> str:
+        return self.tracker.prompt
+
+    @property
+    def state(self) -> TrackState:
+        return self.tracker.state
+
+    @property
+    def device(self) -> str:
+        return self.tracker.device
+
+    def on_prompt(self, text: str) -> bool:
+        """Set the language prompt (encoded once, template kept); False when it is the current one.
+
+        Raises InputError for an empty, over-long or non-printable prompt.
+        """
+        prompt = check_prompt(text, self.max_prompt_chars)
+        if prompt == self.tracker.prompt:
+            return False
+        self.tracker.set_prompt(prompt)
+        return True
+
+    def on_roi(self, box: Box) -> None:
+        """Start or restart on ``box`` with the next frame. Raises InputError for a malformed box."""
+        self._pending_box = check_box(box)
+
+    def reset(self) -> None:
+        """Stop tracking (idle) and forget a pending ROI; the prompt stays."""
+        self._pending_box = None
+        self.tracker.reset()
+
+    def reconfigure(self, config: TrackerConfig) -> None:
+        """Apply a new tracker configuration; raises (and changes nothing) when it cannot."""
+        self.tracker.reconfigure(config)
+
+    def process(self, image_msg: Image | CompressedImage, want_enhanced: bool = False,
+                want_debug: bool = False) -> PipelineOutput:
+        """One frame. Raises msg_adapters.ImageFormatError for an image that cannot be decoded."""
+        t0 = time.perf_counter()
+        frame = frame_of(image_msg)
+        t1 = time.perf_counter()
+        result, started = self._track(frame, want_enhanced)
+        t2 = time.perf_counter()
+        header = image_msg.header
+        showing = result is not None and result.state is TrackState.TRACKING
+        detections = make_detections(header, result.box if showing else None,
+                                     result.score if showing else 0.0, self.prompt, self.track_id)
+        enhanced = None
+        if want_enhanced and result is not None and result.enhanced_crop is not None:
+            enhanced = rgb_to_image(result.enhanced_crop, header)
+        debug = None
+        if want_debug:
+            picture = draw_overlay(frame, None if result is None else result.box, str(self.state),
+                                   None if result is None else result.score, self.prompt, self.track_id,
+                                   bool(result is not None and result.enhanced))
+            debug = rgb_to_image(picture, header)
+        t3 = time.perf_counter()
+        timings = {"decode": (t1 - t0) * 1e3, "track": (t2 - t1) * 1e3, "outputs": (t3 - t2) * 1e3}
+        return PipelineOutput(detections, enhanced, debug, result, stamp_ns(header), self.track_id, started, timings)
+
+    def _track(self, frame: np.ndarray, want_enhanced: bool) -> tuple[TrackResult | None, bool]:
+        if self._pending_box is not None:
+            box, self._pending_box = self._pending_box, None
+            fitted = fit_box(box, frame.shape[1], frame.shape[0])
+            if fitted is None:
+                log.warning("ROI %s lies outside the %dx%d image; ignored, the track goes on unchanged",
+                            tuple(round(v, 1) for v in box), frame.shape[1], frame.shape[0])
+            else:
+                self._serial += 1
+                return self.tracker.initialize(frame, fitted), True
+        if self.tracker.state is TrackState.IDLE:
+            return None, False
+        return self.tracker.update(frame, want_enhanced=want_enhanced), False
