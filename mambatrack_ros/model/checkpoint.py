@@ -1,0 +1,99 @@
+"""Our checkpoint format: the weights together with the config (and so the tokenizer) they belong to.
+
+File = torch.save({"format": FORMAT, "version": __version__, "preset": name, "config": config.to_dict(),
+"model": state_dict, "storage_dtype": "float32" | "float16", **extra}). fp16 storage halves the file
+(the default tiny checkpoint must stay small); weights are always loaded back as fp32.
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Optional
+
+import torch
+from torch import nn
+
+from .. import __version__
+from .language import load_mamba_lm_weights
+from .mambatrack import MambaTrack, build_model
+from .presets import ModelConfig
+from .vim import load_vim_weights
+from .weights_io import CheckpointError, load_into, read_file
+
+__all__ = ["FORMAT", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
+           "load_vim_weights", "load_mamba_lm_weights"]
+
+log = logging.getLogger(__name__)
+
+FORMAT = "mambatrack_ros.checkpoint/1"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+_RESERVED = {"format", "version", "preset", "config", "model", "storage_dtype"}
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A bare name ("tiny") means mambatrack_ros/weights/<name>.pt; anything else is a path."""
+    text = str(name_or_path)
+    if text and "/" not in text and "\\" not in text and not text.endswith((".pt", ".pth")):
+        return WEIGHTS_DIR / f"{text}.pt"
+    return Path(text).expanduser()
+
+
+def save_checkpoint(path: str | Path, model: MambaTrack, extra: Optional[dict[str, Any]] = None,
+                    half: bool = False) -> Path:
+    """Write `model` (and `extra`, e.g. epoch or metrics) to `path`; `half` stores floats as fp16."""
+    extra = dict(extra or {})
+    clash = sorted(_RESERVED & set(extra))
+    if clash:
+        raise ValueError(f"save_checkpoint: extra keys {clash} are reserved")
+    state = {k: (v.half() if half and v.is_floating_point() else v).detach().cpu().clone()
+             for k, v in model.state_dict().items()}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"format": FORMAT, "version": __version__, "preset": model.config.preset,
+               "config": model.config.to_dict(), "model": state,
+               "storage_dtype": "float16" if half else "float32", **extra}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(name_or_path: str | Path, expect_preset: Optional[str] = None) -> dict[str, Any]:
+    """The checked payload of one of our checkpoint files (format, preset and config validated)."""
+    path = resolve_checkpoint(name_or_path)
+    payload = read_file(path)
+    if not isinstance(payload, dict) or "format" not in payload:
+        raise CheckpointError(f"{path}: not a mambatrack_ros checkpoint (no 'format' key); for public Vim or "
+                              "mamba weights use load_vim_weights / load_mamba_lm_weights")
+    if payload["format"] != FORMAT:
+        raise CheckpointError(f"{path}: format {payload['format']!r}, this version reads {FORMAT!r}")
+    for key in ("preset", "config", "model"):
+        if key not in payload:
+            raise CheckpointError(f"{path}: checkpoint has no {key!r} entry")
+    if expect_preset is not None and payload["preset"] != expect_preset:
+        raise CheckpointError(f"{path}: checkpoint is preset {payload['preset']!r}, expected {expect_preset!r}")
+    if payload.get("version") != __version__:
+        log.info("%s was written by mambatrack_ros %s (this is %s)", path, payload.get("version"), __version__)
+    return payload
+
+
+def load_checkpoint(name_or_path: str | Path, device: str | torch.device = "cpu",
+                    expect_preset: Optional[str] = None) -> MambaTrack:
+    """Rebuild the model from the stored config, load its weights, move it to `device`, eval mode."""
+    path = resolve_checkpoint(name_or_path)
+    payload = read_checkpoint(path, expect_preset)
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad config: {exc}") from exc
+    model = build_model(config)
+    load_into(model, payload["model"], path, f"{config.preset} model")
+    model = model.to(device).eval()
+    log.info("loaded %s checkpoint %s", config.preset, path)
+    return model
+
+
+def count_parameters(module: nn.Module) -> tuple[int, int]:
+    """(learnable, total) parameter counts."""
+    params = list(module.parameters())
+    return sum(p.numel() for p in params if p.requires_grad), sum(p.numel() for p in params)

@@ -1,0 +1,98 @@
+"""MambaTrack: MLLE enhancer, Vim encoder over [template; search], Mamba language branch, CMM, center head.
+
+`enhance` is separate from `forward` because the tracking runtime decides per video (or frame) whether
+to enhance, as the authors did ("we manually set thresholds..."); `forward` takes crops either way.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Optional
+
+import torch
+from torch import Tensor, nn
+
+from .cmm import CrossModalMamba
+from .head import CenterPredictor
+from .language import LanguageEncoder
+from .mlle import MLLE
+from .presets import ModelConfig
+from .tokenizer import make_tokenizer
+from .vim import VisionMambaEncoder
+
+log = logging.getLogger(__name__)
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class MambaTrack(nn.Module):
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.tokenizer = make_tokenizer(config.tokenizer, config.tokenizer_path, config.lm_vocab)
+        self.mlle = MLLE(config)
+        self.backbone = VisionMambaEncoder(config)
+        self.language = LanguageEncoder(config)
+        self.cmm = CrossModalMamba(config.embed_dim, config.cmm_d_state, config.cmm_expand, config.d_conv)
+        self.head = CenterPredictor(config.embed_dim, config.head_channels, config.feat_size)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    # language ------------------------------------------------------------------------------------------
+    def tokenize(self, prompts: list[str], device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
+        """Right-padded ids (B, T) and lengths (B,), truncated to `max_prompt_tokens` (logged)."""
+        limit = self.config.max_prompt_tokens
+        encoded = []
+        for text in prompts:
+            ids = self.tokenizer.encode(text)
+            if len(ids) > limit:
+                log.warning("prompt has %d tokens, keeping the first max_prompt_tokens=%d", len(ids), limit)
+                ids = ids[:limit]
+            encoded.append(ids)
+        width = max([len(ids) for ids in encoded] + [0])
+        token_ids = torch.zeros(len(encoded), width, dtype=torch.long)
+        for row, ids in enumerate(encoded):
+            token_ids[row, : len(ids)] = torch.tensor(ids, dtype=torch.long)
+        lengths = torch.tensor([len(ids) for ids in encoded], dtype=torch.long)
+        return token_ids.to(device), lengths.to(device)
+
+    def encode_text(self, token_ids: Tensor, lengths: Optional[Tensor] = None) -> Tensor:
+        """H_t (B, embed_dim) from right-padded token ids (B, T); once per prompt change, not per frame."""
+        return self.language(token_ids, lengths)
+
+    def encode_prompt(self, prompt: str, device: torch.device | str = "cpu") -> Tensor:
+        """H_t (1, embed_dim) for one prompt. An empty prompt gives the [CLS]-only feature; pass
+        `text_feat=None` to `forward` to track without language instead."""
+        token_ids, lengths = self.tokenize([prompt], device)
+        return self.encode_text(token_ids, lengths)
+
+    # vision --------------------------------------------------------------------------------------------
+    def enhance(self, images: Tensor) -> Tensor:
+        """MLLE on RGB crops (B, 3, H, W) in [0, 1], any size -> enhanced, clamped to [0, 1]."""
+        return self.mlle(images).clamp(0.0, 1.0)
+
+    def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
+        """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1]; text_feat (B, C) or None.
+
+        Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
+        pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
+        """
+        cfg = self.config
+        expected = ((cfg.template_size, cfg.template_size), (cfg.search_size, cfg.search_size))
+        for name, img, size in (("template", template, expected[0]), ("search", search, expected[1])):
+            if img.dim() != 4 or img.shape[1] != 3 or tuple(img.shape[-2:]) != size:
+                raise ValueError(f"MambaTrack.forward: {name} has shape {tuple(img.shape)}, "
+                                 f"expected (B, 3, {size[0]}, {size[1]})")
+        tokens = self.backbone((template - self.pixel_mean) / self.pixel_std,
+                               (search - self.pixel_mean) / self.pixel_std)
+        n_z = cfg.num_template_tokens
+        fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
+        s = cfg.feat_size
+        feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
+        score, size, offset = self.head(feat.to(self.head.ctr[0][0].weight.dtype))
+        return {"score_map": score, "size_map": size, "offset_map": offset,
+                "pred_boxes": self.head.cal_bbox(score, size, offset)}
+
+
+def build_model(config: ModelConfig) -> MambaTrack:
+    return MambaTrack(config)

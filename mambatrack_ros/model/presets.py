@@ -1,0 +1,127 @@
+"""Model configurations: the paper's sizes and a small real-time preset of the same structure.
+
+A `ModelConfig` is stored in every checkpoint, so a model can always be rebuilt exactly as it was trained.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Every size that shapes a parameter. Defaults are the paper's (Vim-S, mamba-130m, MLLE 40/[1,2,2])."""
+
+    preset: str = "paper"
+    # crops and patches (OSTrack / Mamba_FETrack: template 128, search 256, patch 16)
+    template_size: int = 128
+    search_size: int = 256
+    stride: int = 16
+    # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
+    embed_dim: int = 384
+    depth: int = 24
+    d_state: int = 16
+    expand: int = 2
+    d_conv: int = 4
+    drop_path: float = 0.0
+    # language branch (mamba-130m; GPT-NeoX-20B BPE, vocab 50277 padded to 50280)
+    lm_d_model: int = 768
+    lm_layers: int = 24
+    lm_vocab: int = 50280
+    lm_d_state: int = 16
+    freeze_language: bool = True
+    tokenizer: str = "gpt-neox-20b"
+    tokenizer_path: str = ""
+    max_prompt_tokens: int = 64
+    # cross-modal mamba
+    cmm_expand: int = 2
+    cmm_d_state: int = 16
+    # center head (OSTrack: 256 channels)
+    head_channels: int = 256
+    # low-light enhancer (Retinexformer/RetinexMamba: n_feat 40, num_blocks [1, 2, 2], d_state 16 doubling)
+    mlle_n_feat: int = 40
+    mlle_num_blocks: tuple[int, int, int] = (1, 2, 2)
+    mlle_d_state: int = 16
+    mlle_expand: int = 2
+    mlle_ffn_mult: int = 4
+
+    def __post_init__(self) -> None:
+        for name in ("template_size", "search_size"):
+            size = getattr(self, name)
+            if size % self.stride:
+                raise ValueError(f"ModelConfig.{name}={size} is not a multiple of stride={self.stride}")
+        if len(self.mlle_num_blocks) != 3:
+            raise ValueError(f"ModelConfig.mlle_num_blocks={self.mlle_num_blocks!r} needs 3 entries "
+                             "(level 1, level 2, bottleneck)")
+        if self.tokenizer not in ("gpt-neox-20b", "byte"):
+            raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
+
+    @property
+    def feat_size(self) -> int:
+        """Side of the search feature map the head predicts on (256 / 16 = 16)."""
+        return self.search_size // self.stride
+
+    @property
+    def num_template_tokens(self) -> int:
+        return (self.template_size // self.stride) ** 2
+
+    @property
+    def num_search_tokens(self) -> int:
+        return self.feat_size ** 2
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["mlle_num_blocks"] = list(self.mlle_num_blocks)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        """Inverse of `to_dict`; unknown keys are an error (a config from a newer, different model)."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {unknown}")
+        values = dict(data)
+        if "mlle_num_blocks" in values:
+            values["mlle_num_blocks"] = tuple(int(v) for v in values["mlle_num_blocks"])
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> "ModelConfig":
+        return dataclasses.replace(self, **changes)
+
+
+PAPER = ModelConfig()
+
+# Same structure, sized for >= 30 frames/s on 2 CPU cores with the compiled scan. The byte-level tokenizer
+# keeps the language embedding tiny (264 x 128) and no pretrained language model exists at this size, so
+# the language encoder is trained. The enhancer is the paper's U-Net with 8 base channels and a small state:
+# its full-resolution IFSSM level dominates its cost at 256 x 256.
+TINY = ModelConfig(
+    preset="tiny",
+    embed_dim=96,
+    depth=6,
+    d_state=8,
+    lm_d_model=128,
+    lm_layers=2,
+    lm_vocab=264,
+    lm_d_state=8,
+    freeze_language=False,
+    tokenizer="byte",
+    cmm_d_state=8,
+    head_channels=64,
+    mlle_n_feat=8,
+    mlle_num_blocks=(1, 1, 1),
+    mlle_d_state=4,
+    mlle_expand=1,
+    mlle_ffn_mult=2,
+)
+
+PRESETS: dict[str, ModelConfig] = {"paper": PAPER, "tiny": TINY}
+
+
+def get_preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,125 @@
+"""Vision Mamba (Vim) encoder over the joint [template; search] token sequence, and the Vim-S loader.
+
+As in Mamba_FETrack (MambaTrack's code base): one shared 16x16 patch embedding, separate learned position
+embeddings for template (8x8) and search (16x16), no cls token, one bidirectional scan over the 320 tokens.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .mamba import BiMambaMixer, Block, RMSNorm, init_mamba_weights, run_blocks
+from .presets import ModelConfig
+from .weights_io import CheckpointError, load_into, read_file, state_dict_from
+
+log = logging.getLogger(__name__)
+
+
+class PatchEmbed(nn.Module):
+    """Non-overlapping patches -> tokens (timm/Vim `PatchEmbed`, key `patch_embed.proj`)."""
+
+    def __init__(self, patch: int, dim: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(3, dim, kernel_size=patch, stride=patch)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class VisionMambaEncoder(nn.Module):
+    """H_z, H_x = Vim([patch(z) + pos_z; patch(x) + pos_x]); returns all Nz + Nx normed tokens."""
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        dim = config.embed_dim
+        self.num_template_tokens = config.num_template_tokens
+        self.patch_embed = PatchEmbed(config.stride, dim)
+        self.pos_embed_z = nn.Parameter(torch.zeros(1, config.num_template_tokens, dim))
+        self.pos_embed_x = nn.Parameter(torch.zeros(1, config.num_search_tokens, dim))
+        drop = torch.linspace(0, config.drop_path, config.depth).tolist()
+        drop = [0.0] + drop[:-1]  # Vim's inter_dpr: block i gets rate i-1 (its drop acts on the incoming add)
+        self.layers = nn.ModuleList(
+            Block(dim, BiMambaMixer(dim, config.d_state, config.d_conv, config.expand, divide_out=True), p)
+            for p in drop
+        )
+        self.norm_f = RMSNorm(dim)
+        self._init_weights(config.depth)
+
+    def _init_weights(self, depth: int) -> None:
+        """Vim: lecun-normal patch conv, trunc-normal(.02) position embeddings, mamba init for the layers."""
+        fan_in = self.patch_embed.proj.weight[0].numel()
+        nn.init.trunc_normal_(self.patch_embed.proj.weight, std=math.sqrt(1.0 / fan_in) / 0.87962566103423978)
+        nn.init.zeros_(self.patch_embed.proj.bias)
+        nn.init.trunc_normal_(self.pos_embed_z, std=0.02)
+        nn.init.trunc_normal_(self.pos_embed_x, std=0.02)
+        init_mamba_weights(self.layers, depth)
+
+    def forward(self, template: Tensor, search: Tensor) -> Tensor:
+        z = self.patch_embed(template) + self.pos_embed_z
+        x = self.patch_embed(search) + self.pos_embed_x
+        return run_blocks(self.layers, self.norm_f, torch.cat([z, x], dim=1))
+
+
+def _patch_grid(pos_embed: Tensor, path: str | Path) -> Tensor:
+    """The square grid of patch position embeddings (1, C, S, S) from a Vim `pos_embed`.
+
+    Vim's middle-cls-token models insert the cls token at index M // 2 of the M patches *before* adding
+    pos_embed, so the cls slot is pos_embed[:, M // 2] (98 of 197), not index 0 as in ViT/OSTrack.
+    """
+    n = pos_embed.shape[1]
+    side = math.isqrt(n)
+    if side * side == n:
+        patches = pos_embed
+    else:
+        side = math.isqrt(n - 1)
+        if side * side != n - 1:
+            raise CheckpointError(f"{path}: pos_embed has {n} tokens, neither a square grid nor grid + 1 cls")
+        middle = (n - 1) // 2
+        patches = torch.cat([pos_embed[:, :middle], pos_embed[:, middle + 1:]], dim=1)
+    return patches.reshape(1, side, side, -1).permute(0, 3, 1, 2).float()
+
+
+def _resize_grid(grid: Tensor, tokens: int) -> Tensor:
+    side = math.isqrt(tokens)
+    out = F.interpolate(grid, size=(side, side), mode="bicubic", align_corners=False)
+    return out.flatten(2).transpose(1, 2)
+
+
+def load_vim_weights(model: nn.Module, path: str | Path) -> None:
+    """Load a hustvl Vim checkpoint (dict key `model`) into the visual encoder of `model`.
+
+    `model` is a `MambaTrack` or a `VisionMambaEncoder`. The 14x14 patch position embeddings are
+    interpolated (bicubic, as OSTrack's finetune) to the template and search grids. A checkpoint deeper
+    than the model fills its first layers (logged); one shallower, or any shape mismatch, is an error.
+    The classifier head and cls token are not used by the tracker and are skipped.
+    """
+    encoder = getattr(model, "backbone", model)
+    if not isinstance(encoder, VisionMambaEncoder):
+        raise TypeError(f"load_vim_weights: expected a MambaTrack or VisionMambaEncoder, got {type(model).__name__}")
+    state = state_dict_from(read_file(path), path, keys=("model",))
+    if "pos_embed" not in state:
+        raise CheckpointError(f"{path}: no 'pos_embed' key; is this a Vim checkpoint?")
+    depth = len(encoder.layers)
+    mapped: dict[str, Tensor] = {}
+    skipped: list[str] = []
+    for key, value in state.items():
+        if key.startswith("layers."):
+            if int(key.split(".")[1]) < depth:
+                mapped[key] = value
+            else:
+                skipped.append(key)
+        elif key.startswith(("patch_embed.", "norm_f.")):
+            mapped[key] = value
+        elif key != "pos_embed":
+            skipped.append(key)
+    grid = _patch_grid(state["pos_embed"], path)
+    mapped["pos_embed_z"] = _resize_grid(grid, encoder.pos_embed_z.shape[1])
+    mapped["pos_embed_x"] = _resize_grid(grid, encoder.pos_embed_x.shape[1])
+    load_into(encoder, mapped, path, "Vim weights into the visual encoder")
+    log.info("loaded Vim weights from %s into %d layers (%d file keys not used, e.g. %s)",
+             path, depth, len(skipped), skipped[:3])
