@@ -51,7 +51,10 @@ cmake -S "$REPO/interfaces/vision_msgs" -B "$BUILD_DIR" "${GENERATOR[@]}" \
   -DPython3_FIND_VIRTUALENV=ONLY \
   -DBUILD_TESTING=OFF \
   --log-level=WARNING
-cmake --build "$BUILD_DIR" --parallel "$(nproc 2>/dev/null || echo 2)"
+LOG="$BUILD_DIR/build.log"
+echo "  compiling (log: $LOG)"
+cmake --build "$BUILD_DIR" --parallel "$(nproc 2>/dev/null || echo 2)" >"$LOG" 2>&1 \
+  || { tail -n 40 "$LOG" >&2; echo "error: vision_msgs build failed; full log in $LOG" >&2; exit 1; }
 cmake --install "$BUILD_DIR" >/dev/null
 
 "$PYTHON" -c "from vision_msgs.msg import Detection2DArray" \
