@@ -1,0 +1,284 @@
+"""The live ROS 2 node: the executor serves ROS traffic, one worker thread runs enhancer and tracker.
+
+The image callback only drops the message into a one-slot mailbox (newest wins, overwrites counted as
+drops), so the executor never waits for the network and the result always belongs to a recent frame.
+Prompts, ROIs and resets go through the same mailbox, so the worker applies them in arrival order.
+"""
+from __future__ import annotations
+
+import array
+import threading
+import time
+import traceback
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CompressedImage, Image, RegionOfInterest
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+from vision_msgs.msg import Detection2DArray
+
+from mambatrack_ros.node.logging_bridge import route_to_ros, unroute
+from mambatrack_ros.node.mailbox import Mailbox, Work
+from mambatrack_ros.node.params import PARAMETERS, NodeSettings, settings_from_values
+from mambatrack_ros.node.pipeline import InputError, TrackingPipeline, check_box, check_prompt
+from mambatrack_ros.node.qos import (
+    COMMAND_QOS,
+    DETECTIONS_QOS,
+    DIAGNOSTICS_QOS,
+    IMAGE_OUT_QOS,
+    PROMPT_QOS,
+    image_qos,
+)
+from mambatrack_ros.node.stats import NodeStats
+from mambatrack_ros.tracking.tracker import TrackState
+from msg_adapters import ImageFormatError, MessageFieldError, roi_to_box, string_text
+from msg_adapters.diagnostics import make_diagnostics
+
+
+class LogThrottle:
+    """First occurrence of a message at once, then at most one per ``period`` s with a count of the rest.
+
+    Keyed by the text, so two different bad inputs each get their first warning (per-call-site throttling
+    would hide the second). Wall time is fine here: this paces the console, it stamps nothing.
+    """
+
+    def __init__(self, period: float = 5.0, max_keys: int = 256) -> None:
+        self._period, self._max_keys = period, max_keys
+        self._seen: dict[str, list[float | int]] = {}
+        self._lock = threading.Lock()
+
+    def check(self, key: str) -> int | None:
+        """None to stay quiet, else the number of repeats suppressed since the last time it was shown."""
+        now = time.monotonic()
+        with self._lock:
+            entry = self._seen.get(key)
+            if entry is None:
+                if len(self._seen) >= self._max_keys:
+                    self._seen.pop(next(iter(self._seen)))
+                self._seen[key] = [now, 0]
+                return 0
+            if now - entry[0] >= self._period:
+                suppressed, entry[0], entry[1] = entry[1], now, 0
+                return int(suppressed)
+            entry[1] += 1
+            return None
+
+
+def _plain(value: Any) -> Any:
+    """Parameter arrays arrive as array.array; validation works on lists."""
+    return list(value) if isinstance(value, array.array) else value
+
+
+class MambaTrackNode(Node):
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("mambatrack", **kwargs)
+        self._routes = route_to_ros(self.get_logger())
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description, dynamic_typing=True))
+        self._settings: NodeSettings = settings_from_values(self._parameter_values())
+        self._throttle = LogThrottle()
+        self._stats = NodeStats()
+        self._mailbox = Mailbox()
+        self._last_state = TrackState.IDLE
+        self._last_score: float | None = None
+        self._last_enhanced = False
+        self._pipeline = TrackingPipeline(self._settings.tracker, self._settings.initial_roi,
+                                          self._settings.initial_prompt, self._settings.max_prompt_length)
+
+        self._detections_pub = self.create_publisher(Detection2DArray, "detections", DETECTIONS_QOS)
+        self._enhanced_pub = self.create_publisher(Image, "enhanced_image", IMAGE_OUT_QOS)
+        self._debug_pub = self.create_publisher(Image, "debug_image", IMAGE_OUT_QOS)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
+        self._image_subs: list = []
+        self._subscribe_images()
+        self.create_subscription(String, "prompt", self._on_prompt, PROMPT_QOS)
+        self.create_subscription(RegionOfInterest, "init_roi", self._on_roi, COMMAND_QOS)
+        self.create_service(SetBool, "enable", self._on_enable)
+        self._reset_srv = self.create_service(Trigger, "reset", self._on_reset)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._diag_timer = self.create_timer(self._settings.diagnostics_period, self._publish_diagnostics,
+                                             clock=self._steady)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._worker = threading.Thread(target=self._work_loop, name="mambatrack-worker", daemon=True)
+        self._worker.start()
+        s = self._settings
+        self.get_logger().info(
+            f"mambatrack ready: checkpoint {s.tracker.checkpoint!r} on {self._pipeline.device}, "
+            f"enhance {s.tracker.enhance_mode}, image QoS {s.image_reliability} depth 1"
+            f"{' (+ image/compressed)' if s.subscribe_compressed else ''}, "
+            f"{'waiting for init_roi' if s.initial_roi is None else f'initial ROI {s.initial_roi}'}")
+
+    # --- life cycle ---------------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the worker (it finishes the frame in hand) and unhook logging; call before destroy_node."""
+        self._mailbox.close()
+        self._worker.join(timeout=30.0)
+        unroute(self._routes)
+
+    def _parameter_values(self) -> dict[str, Any]:
+        return {name: _plain(self.get_parameter(name).value) for name in PARAMETERS}
+
+    def _subscribe_images(self) -> None:
+        for sub in self._image_subs:
+            self.destroy_subscription(sub)
+        qos = image_qos(self._settings.image_reliability)
+        self._image_subs = [self.create_subscription(Image, "image", self._on_image, qos)]
+        if self._settings.subscribe_compressed:
+            self._image_subs.append(self.create_subscription(CompressedImage, "image/compressed", self._on_image, qos))
+
+    # --- executor side --------------------------------------------------------------------------------------
+
+    def _warn(self, text: str) -> None:
+        suppressed = self._throttle.check(text)
+        if suppressed is not None:
+            self.get_logger().warning(text + (f" (repeated {suppressed} more times)" if suppressed else ""))
+
+    def _on_image(self, msg: Image | CompressedImage) -> None:
+        self._stats.received()
+        if self._settings.enabled:
+            self._mailbox.post_frame(msg)
+
+    def _on_prompt(self, msg: String) -> None:
+        try:
+            self._mailbox.post_prompt(check_prompt(string_text(msg), self._settings.max_prompt_length))
+        except InputError as err:
+            self._warn(f"prompt topic: {err}")
+
+    def _on_roi(self, msg: RegionOfInterest) -> None:
+        try:
+            self._mailbox.post_roi(check_box(roi_to_box(msg)))
+        except (MessageFieldError, InputError) as err:
+            self._warn(f"init_roi topic: {err}; the track goes on unchanged")
+
+    def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        result = self.set_parameters([Parameter("enabled", value=bool(request.data))])[0]
+        response.success = result.successful
+        response.message = ("enabled" if request.data else "disabled") if result.successful else result.reason
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self._mailbox.post_reset()
+        response.success, response.message = True, "reset: idle until the next init_roi"
+        self.get_logger().info("reset requested: tracking stops until the next init_roi")
+        return response
+
+    def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection."""
+        values = self._parameter_values()
+        values.update({p.name: _plain(p.value) for p in params if p.name in PARAMETERS})
+        try:
+            new = settings_from_values(values)
+        except ValueError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        old = self._settings
+        if new.tracker != old.tracker:
+            try:
+                self._pipeline.reconfigure(new.tracker)
+            except Exception as err:  # a checkpoint that does not load, CUDA asked for but absent, ...
+                return SetParametersResult(successful=False, reason=f"cannot apply tracker settings: {err}")
+        self._settings = new
+        self._pipeline.max_prompt_chars = new.max_prompt_length
+        if (new.image_reliability, new.subscribe_compressed) != (old.image_reliability, old.subscribe_compressed):
+            self._subscribe_images()
+        if new.initial_roi is not None and new.initial_roi != old.initial_roi:
+            self._mailbox.post_roi(new.initial_roi)
+        if new.initial_prompt and new.initial_prompt != old.initial_prompt:
+            self._mailbox.post_prompt(new.initial_prompt)
+        if new.diagnostics_period != old.diagnostics_period:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = self.create_timer(new.diagnostics_period, self._publish_diagnostics,
+                                                 clock=self._steady)
+        changed = sorted(p.name for p in params if p.name in PARAMETERS)
+        if changed:
+            self.get_logger().info(f"parameters applied: {', '.join(changed)}")
+        return SetParametersResult(successful=True)
+
+    def _publish_diagnostics(self) -> None:
+        window = self._stats.snapshot()
+        lat = sorted(window.latencies_ms)
+        state = self._last_state
+        enabled = self._settings.enabled
+        if window.errors:
+            level, message = "error", f"worker errors: {self._stats.last_error}"
+        elif not enabled:
+            level, message = "ok", "disabled"
+        elif state is TrackState.LOST or window.rejected:
+            level = "warn"
+            message = "target lost" if state is TrackState.LOST else f"{window.rejected} images rejected"
+        else:
+            level, message = "ok", "tracking" if state is TrackState.TRACKING else "idle: waiting for init_roi"
+        values = {
+            "state": str(state), "enabled": enabled, "track_id": self._pipeline.track_id,
+            "prompt": self._pipeline.prompt, "score": "" if self._last_score is None else self._last_score,
+            "enhancer": "on" if self._last_enhanced else "off", "device": self._pipeline.device,
+            "rate_hz": window.processed / window.seconds if window.seconds > 0 else 0.0,
+            "input_rate_hz": window.received / window.seconds if window.seconds > 0 else 0.0,
+            "latency_ms_mean": sum(lat) / len(lat) if lat else "",
+            "latency_ms_max": lat[-1] if lat else "",
+            "frames_received": window.total_received, "frames_processed": window.total_processed,
+            "frames_dropped": self._mailbox.dropped, "frames_rejected": window.total_rejected,
+            "worker_errors": window.total_errors, "last_error": self._stats.last_error,
+        }
+        self._diagnostics_pub.publish(make_diagnostics(
+            self.get_clock().now().nanoseconds, f"{self.get_fully_qualified_name()}: tracker",
+            self._pipeline.device, level, message, values))
+
+    # --- worker side ------------------------------------------------------------------------------------------
+
+    def _work_loop(self) -> None:
+        while (work := self._mailbox.take()) is not None:
+            self._guarded(self._apply_commands, work)
+            if work.frame is not None:
+                self._guarded(self._process, work.frame)
+
+    def _guarded(self, step, *args: Any) -> None:
+        """Run one worker step; bad input is a warning, anything else an error on the log and diagnostics."""
+        try:
+            step(*args)
+        except ImageFormatError as err:
+            self._stats.rejected()
+            self._warn(f"image ignored: {err}")
+        except InputError as err:
+            self._warn(str(err))
+        except Exception as err:
+            text = f"{type(err).__name__}: {err}"
+            self._stats.error(text)
+            suppressed = self._throttle.check(text)
+            if suppressed is not None:
+                self.get_logger().error(f"worker error (node keeps running): {text}\n{traceback.format_exc()}")
+
+    def _apply_commands(self, work: Work) -> None:
+        if work.reset:
+            self._pipeline.reset()
+            self._last_state, self._last_score = TrackState.IDLE, None
+        if work.prompt is not None and self._pipeline.on_prompt(work.prompt):
+            self.get_logger().info(f"prompt set: {self._pipeline.prompt!r}")
+        if work.roi is not None:
+            self._pipeline.on_roi(work.roi)
+
+    def _process(self, msg: Image | CompressedImage) -> None:
+        settings = self._settings
+        want_enhanced = settings.publish_enhanced_image and self._enhanced_pub.get_subscription_count() > 0
+        want_debug = settings.publish_debug_image and self._debug_pub.get_subscription_count() > 0
+        out = self._pipeline.process(msg, want_enhanced=want_enhanced, want_debug=want_debug)
+        self._detections_pub.publish(out.detections)
+        if out.enhanced is not None:
+            self._enhanced_pub.publish(out.enhanced)
+        if out.debug is not None:
+            self._debug_pub.publish(out.debug)
+        self._stats.processed((self.get_clock().now().nanoseconds - out.stamp_ns) / 1e6)
+        result = out.result
+        state = TrackState.IDLE if result is None else result.state
+        if out.started:
+            self.get_logger().info(f"track {out.track_id} started at {tuple(round(v, 1) for v in result.box)}")
+        elif state is not self._last_state:
+            self.get_logger().info(f"track {out.track_id}: {self._last_state} -> {state}")
+        self._last_state = state
+        self._last_score = None if result is None else result.score
+        self._last_enhanced = bool(result is not None and result.enhanced)

@@ -1,0 +1,26 @@
+# Parameters of the mambatrack node (standard ROS 2 parameter file):
+#   mambatrack_node --ros-args --params-file params/mambatrack.yaml
+# Every value is validated at start and on `ros2 param set`; a bad value is rejected with the reason.
+mambatrack:
+  ros__parameters:
+    # Model
+    checkpoint: tiny            # preset name (mambatrack_ros/weights/<name>.pt) or a path to a .pt file
+    preset: ""                  # when set, the checkpoint must hold this preset (paper | tiny)
+    device: auto                # auto (CUDA when present) | cpu | cuda | cuda:N
+    # Low-light enhancer (MLLE), decided per frame from the search crop's brightness
+    enhance_mode: auto          # auto | always | never
+    enhance_threshold: 0.25     # mean crop brightness in [0, 1] below which `auto` enhances
+    # Lost target: `lost_frames` consecutive frames under `score_threshold`
+    score_threshold: 0.3
+    lost_frames: 5
+    # Inputs
+    image_reliability: best_effort   # best_effort (matches any camera) | reliable (lossless bag playback)
+    subscribe_compressed: false      # also subscribe to image/compressed
+    initial_roi: [0.0, 0.0, 0.0, 0.0]  # x, y, w, h in pixels to start on the first frame; all zero = none
+    initial_prompt: ""               # prompt until one arrives on the `prompt` topic
+    max_prompt_length: 1000          # characters
+    # Outputs (debug and enhanced images are only computed while someone subscribes)
+    publish_debug_image: true
+    publish_enhanced_image: true
+    enabled: true
+    diagnostics_period: 1.0     # seconds

@@ -1,0 +1,100 @@
+"""TrackingPipeline in-process: the per-frame work the node and the bag replay share (random-weight model)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sensor_msgs.msg import Image
+
+from mambatrack_ros.node.mailbox import Mailbox
+from mambatrack_ros.node.pipeline import InputError, TrackingPipeline, check_box, check_prompt, fit_box
+from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
+from msg_adapters import ImageFormatError, image_to_rgb, make_header, rgb_to_compressed, rgb_to_image, stamp_ns
+from msg_adapters.detections import detections_to_tracks
+
+H, W = 240, 320
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    import torch
+
+    from mambatrack_ros.model.checkpoint import save_checkpoint
+    from mambatrack_ros.model.mambatrack import build_model
+    from mambatrack_ros.model.presets import get_preset
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
+    save_checkpoint(path, build_model(get_preset("tiny")))
+    return str(path)
+
+
+def scene(i: int) -> np.ndarray:
+    """Textured background with a bright square moving right."""
+    rng = np.random.default_rng(7)
+    frame = rng.integers(20, 90, (H, W, 3), dtype=np.uint8)
+    x = 60 + 4 * i
+    frame[100:140, x:x + 40] = (230, 200, 60)
+    return frame
+
+
+def test_prompt_and_box_checks():
+    assert check_prompt("  red   car ") == "red car"
+    for bad in ("", "   ", "x" * 100_001, "a\x00b"):
+        with pytest.raises(InputError, match="prompt"):
+            check_prompt(bad)
+    with pytest.raises(InputError, match="width and height"):
+        check_box((1, 2, 0, 5))
+    with pytest.raises(InputError, match="non-finite"):
+        check_box((float("nan"), 0, 1, 1))
+    assert fit_box((-10, -10, 30, 30), W, H) == (0.0, 0.0, 20.0, 20.0)
+    assert fit_box((W + 5, 0, 10, 10), W, H) is None
+
+
+def test_mailbox_newest_frame_wins_and_reset_cancels_older_roi():
+    box = Mailbox()
+    assert box.post_frame(1) is False and box.post_frame(2) is True and box.dropped == 1
+    box.post_roi((0, 0, 1, 1))
+    box.post_reset()
+    box.post_prompt("car")
+    work = box.take(timeout=0.1)
+    assert (work.frame, work.reset, work.roi, work.prompt) == (2, True, None, "car")
+    box.post_reset()
+    box.post_roi((1, 1, 2, 2))
+    work = box.take(timeout=0.1)
+    assert work.reset and work.roi == (1, 1, 2, 2)
+    assert box.take(timeout=0.05) is None  # nothing pending: waits, then gives up
+    box.close()
+    assert box.take() is None
+
+
+def test_pipeline_copies_headers_and_restarts_with_new_track_ids(checkpoint):
+    pipe = TrackingPipeline(TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="always"),
+                            prompt="yellow box")
+    idle = pipe.process(rgb_to_image(scene(0), make_header(1_000, "cam")))
+    assert idle.result is None and idle.detections.detections == [] and stamp_ns(idle.detections.header) == 1_000
+
+    pipe.on_roi((60.0, 100.0, 40.0, 40.0))
+    first = pipe.process(rgb_to_image(scene(1), make_header(2_000, "cam")), want_enhanced=True, want_debug=True)
+    assert first.started and first.track_id == "1" and first.result.state is TrackState.TRACKING
+    (track,) = detections_to_tracks(first.detections)
+    assert track.class_id == "yellow box" and track.track_id == "1" and track.box == first.result.box
+
+    msg = rgb_to_compressed(scene(2), make_header(3_000, "cam"), "png")
+    out = pipe.process(msg, want_enhanced=True, want_debug=True)
+    for header in (out.detections.header, out.enhanced.header, out.debug.header):
+        assert (stamp_ns(header), header.frame_id) == (3_000, "cam")
+    assert (out.debug.height, out.debug.width) == (H, W) and out.enhanced.height == 256
+    assert not np.array_equal(image_to_rgb(out.debug), scene(2))  # something was drawn
+    assert out.result.enhanced
+
+    pipe.on_roi((W + 50.0, 0.0, 10.0, 10.0))  # outside: warned and ignored, the track goes on
+    kept = pipe.process(rgb_to_image(scene(3), make_header(4_000, "cam")))
+    assert not kept.started and kept.track_id == "1" and kept.result is not None
+
+    pipe.reset()
+    assert pipe.process(rgb_to_image(scene(4), make_header(5_000, "cam"))).result is None
+    pipe.on_roi((70.0, 100.0, 40.0, 40.0))
+    assert pipe.process(rgb_to_image(scene(5), make_header(6_000, "cam"))).track_id == "2"
+
+    with pytest.raises(ImageFormatError, match="encoding"):
+        pipe.process(Image(height=2, width=2, encoding="32FC1", step=16, data=bytes(32)))
