@@ -1,0 +1,91 @@
+"""Mamba blocks against expectations built here from the reference scan, independently of the model code."""
+import torch
+import torch.nn.functional as F
+
+from mambatrack_ros.model.mamba import BiMambaMixer, MambaMixer, RMSNorm, ssm_scan
+from mambatrack_ros.model.selective_scan import selective_scan_ref
+
+
+def _one_direction(x, z, conv, x_proj, dt_proj, a_log, d_skip):
+    """mamba_inner_ref for one direction: x, z (B, D, L) -> y (B, D, L)."""
+    length = x.shape[-1]
+    rank, n = dt_proj.in_features, a_log.shape[1]
+    x = F.silu(conv(x)[..., :length])
+    x_dbl = x_proj(x.transpose(1, 2))  # (B, L, R + 2N)
+    delta = (x_dbl[..., :rank] @ dt_proj.weight.T).transpose(1, 2)
+    b_mat = x_dbl[..., rank:rank + n].transpose(1, 2)
+    c_mat = x_dbl[..., rank + n:].transpose(1, 2)
+    return selective_scan_ref(x, delta, -torch.exp(a_log), b_mat, c_mat, d_skip, z,
+                              delta_bias=dt_proj.bias, delta_softplus=True)
+
+
+def test_bidirectional_mixer_is_forward_plus_flipped_backward_averaged():
+    torch.manual_seed(0)
+    mixer = BiMambaMixer(d_model=16, d_state=4, d_conv=4, expand=2).eval()
+    with torch.no_grad():  # make the two branches really differ
+        mixer.A_b_log.add_(0.3)
+        mixer.D_b.mul_(-0.5)
+    h = torch.randn(2, 11, 16)
+    with torch.no_grad():
+        x, z = (mixer.in_proj(h).transpose(1, 2)).chunk(2, dim=1)
+        y_f = _one_direction(x, z, mixer.conv1d, mixer.x_proj, mixer.dt_proj, mixer.A_log, mixer.D)
+        y_b = _one_direction(x.flip(-1), z.flip(-1), mixer.conv1d_b, mixer.x_proj_b, mixer.dt_proj_b,
+                             mixer.A_b_log, mixer.D_b).flip(-1)
+        expected = mixer.out_proj(((y_f + y_b) / 2).transpose(1, 2))
+        got = mixer(h)
+    assert got.shape == (2, 11, 16)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-4)
+
+
+def test_causal_mixer_matches_reference_and_ignores_the_future():
+    torch.manual_seed(1)
+    mixer = MambaMixer(d_model=12, d_state=4).eval()
+    h = torch.randn(1, 9, 12)
+    with torch.no_grad():
+        x, z = mixer.in_proj(h).transpose(1, 2).chunk(2, dim=1)
+        expected = mixer.out_proj(
+            _one_direction(x, z, mixer.conv1d, mixer.x_proj, mixer.dt_proj, mixer.A_log, mixer.D).transpose(1, 2))
+        got = mixer(h)
+        changed = h.clone()
+        changed[:, 6:] = torch.randn(1, 3, 12)
+        got_changed = mixer(changed)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(got_changed[:, :6], got[:, :6])
+    assert not torch.allclose(got_changed[:, 6:], got[:, 6:])
+
+
+def test_grouped_scan_equals_separate_scans():
+    torch.manual_seed(2)
+    batch, d, length, n, rank, k = 2, 6, 7, 3, 2, 3
+    xs = torch.randn(batch, k * d, length)
+    zs = torch.randn(batch, k * d, length)
+    x_proj_w = torch.randn(k, rank + 2 * n, d) * 0.3
+    dt_w = torch.randn(k, d, rank) * 0.3
+    dt_b = torch.randn(k * d) * 0.1 - 2
+    a_log = torch.rand(k * d, n)
+    d_skip = torch.randn(k * d)
+    together = ssm_scan(xs, k, x_proj_w, dt_w, dt_b, a_log, d_skip, zs)
+    for i in range(k):
+        sl = slice(i * d, (i + 1) * d)
+        alone = ssm_scan(xs[:, sl], 1, x_proj_w[i:i + 1], dt_w[i:i + 1], dt_b[sl], a_log[sl], d_skip[sl], zs[:, sl])
+        torch.testing.assert_close(together[:, sl], alone, atol=1e-5, rtol=1e-4)
+
+
+def test_rmsnorm_formula_and_dtype():
+    norm = RMSNorm(8)
+    with torch.no_grad():
+        norm.weight.copy_(torch.linspace(0.5, 2.0, 8))
+    x = torch.randn(3, 8)
+    expected = x / torch.sqrt((x ** 2).mean(-1, keepdim=True) + 1e-5) * norm.weight
+    torch.testing.assert_close(norm(x), expected)
+    assert norm(x.double()).dtype == torch.float64
+
+
+def test_mixer_initialisation_follows_mamba():
+    mixer = BiMambaMixer(d_model=32, d_state=16)
+    a = -torch.exp(mixer.A_log)
+    torch.testing.assert_close(a[0], -torch.arange(1, 17, dtype=torch.float32))
+    dt = F.softplus(mixer.dt_proj_b.bias)
+    assert dt.min() >= 1e-4 - 1e-7 and dt.max() <= 0.1 + 1e-6
+    assert torch.equal(mixer.D_b, torch.ones(64))
+    assert mixer.x_proj.weight.shape == (2 + 32, 64)  # dt_rank ceil(32 / 16) = 2, plus B and C
