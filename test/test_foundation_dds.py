@@ -3,9 +3,11 @@
 Run as a script, this file is the publishing child: conftest has already put the domain, discovery range
 and Fast DDS profile into the environment it inherits.
 """
+import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -14,6 +16,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 TOPIC = "/foundation/detections"
 QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CHILD_LIFETIME_S = 20.0
+PROFILE = Path(__file__).resolve().parents[1] / "params" / "fastdds.xml"
 
 
 def expected_message():
@@ -78,6 +81,25 @@ def test_detection2darray_received_from_another_process():
         child.terminate()
         child.wait(timeout=5)
         rclpy.shutdown(context=context)
+
+
+def _start_participant(profile: Path) -> str:
+    """Output (Fast DDS logs to stdout) of a fresh process that brings up one participant with `profile`."""
+    env = dict(os.environ, FASTRTPS_DEFAULT_PROFILES_FILE=str(profile))
+    code = "import rclpy; rclpy.init(); rclpy.create_node('foundation_profile_probe').destroy_node(); rclpy.shutdown()"
+    done = subprocess.run([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True, timeout=30)
+    assert done.returncode == 0, done.stdout
+    return done.stdout
+
+
+def test_fastdds_profile_is_loaded_without_errors(tmp_path):
+    """Fast DDS only logs a bad profile and carries on with defaults, so check its log; a broken copy shows
+    the check can see the difference."""
+    assert "XMLPARSER" not in _start_participant(PROFILE)
+    broken = tmp_path / "broken.xml"
+    broken.write_text(PROFILE.read_text().replace("</segment_size>", "</segment_sizes>"))
+    assert "XMLPARSER" in _start_participant(broken)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,14 @@
 """The vision_msgs built into the venv (or installed by ROS) is wire-compatible with Jazzy's vision_msgs 4.1.x."""
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import pytest
 import rclpy
+
+BUILD_SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "build_vision_msgs.sh"
 
 # The hash of a real vision_msgs 4.1.x build; equal hashes mean equal field layouts, nested types included.
 DETECTION2DARRAY_HASH = "RIHS01_214274120007f4a683866481336b70310268cfa107aebe9d594a6acf75bda968"
@@ -43,3 +49,14 @@ def test_detection2darray_type_hash_matches_jazzy_4_1():
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+def test_build_script_leaves_an_importable_vision_msgs_alone(tmp_path):
+    """`make vision_msgs` must never rebuild (or shadow) a vision_msgs that already imports."""
+    _vision_msgs()
+    build_dir = tmp_path / "build"
+    env = dict(os.environ, PYTHON=sys.executable, BUILD_DIR=str(build_dir))
+    done = subprocess.run(["bash", str(BUILD_SCRIPT)], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert "nothing to build" in done.stdout
+    assert not build_dir.exists()

@@ -6,7 +6,8 @@
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-PYTHON="$(command -v "${PYTHON:-$REPO/.venv/bin/python}")" || { echo "error: python '${PYTHON:-}' not found" >&2; exit 1; }
+WANTED="${PYTHON:-$REPO/.venv/bin/python}"
+PYTHON="$(command -v "$WANTED")" || { echo "error: python '$WANTED' not found (make venv creates it)" >&2; exit 1; }
 case "$PYTHON" in /*) ;; *) PYTHON="$PWD/$PYTHON" ;; esac  # absolute for CMake, symlink kept (it is the venv)
 BUILD_DIR="${BUILD_DIR:-$REPO/build/vision_msgs}"
 
@@ -14,7 +15,8 @@ PREFIX="$("$PYTHON" -c 'import sys; print(sys.prefix)')"
 
 # --rebuild (the Makefile passes it when the .msg sources changed) rebuilds our own copy in this venv,
 # never one that comes from a ROS install.
-if FOUND="$("$PYTHON" -c "import vision_msgs.msg, os; print(os.path.realpath(vision_msgs.__file__))" 2>/dev/null)"; then
+FIND='import os, vision_msgs.msg; print(os.path.realpath(vision_msgs.__file__))'
+if FOUND="$("$PYTHON" -c "$FIND" 2>/dev/null)"; then
   if [ "${1:-}" != "--rebuild" ] || [[ "$FOUND" != "$(realpath "$PREFIX")"/* ]]; then
     echo "vision_msgs already importable ($FOUND); nothing to build"
     exit 0
@@ -25,7 +27,8 @@ if [ "$PREFIX" = "$("$PYTHON" -c 'import sys; print(sys.base_prefix)')" ]; then
   exit 1
 fi
 for tool in cmake c++; do
-  command -v "$tool" >/dev/null || { echo "error: '$tool' not found; vision_msgs needs CMake >= 3.19 and a C++ compiler" >&2; exit 1; }
+  command -v "$tool" >/dev/null \
+    || { echo "error: '$tool' not found; vision_msgs needs CMake >= 3.19 and a C++ compiler" >&2; exit 1; }
 done
 
 GENERATOR=()
@@ -33,8 +36,9 @@ if [ -x "$PREFIX/bin/ninja" ]; then
   GENERATOR=(-G Ninja -DCMAKE_MAKE_PROGRAM="$PREFIX/bin/ninja")
 fi
 
-# A build tree configured for another venv or generator cannot be reused.
-if [ -f "$BUILD_DIR/CMakeCache.txt" ] && ! grep -qx "CMAKE_INSTALL_PREFIX:PATH=$PREFIX" "$BUILD_DIR/CMakeCache.txt"; then
+# A build tree configured for another venv cannot be reused.
+CACHE="$BUILD_DIR/CMakeCache.txt"
+if [ -f "$CACHE" ] && ! grep -qx "CMAKE_INSTALL_PREFIX:PATH=$PREFIX" "$CACHE"; then
   rm -rf "$BUILD_DIR"
 fi
 
