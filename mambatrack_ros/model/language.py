@@ -61,7 +61,7 @@ class LanguageEncoder(nn.Module):
         if lengths is None:
             lengths = torch.full((batch,), length, dtype=torch.long, device=token_ids.device)
         vocab = self.lm.backbone.embedding.num_embeddings
-        if token_ids.numel() and (int(token_ids.min()) < 0 or int(token_ids.max()) >= vocab):
+        if token_ids.numel() and not token_ids.is_meta and (int(token_ids.min()) < 0 or int(token_ids.max()) >= vocab):
             raise ValueError(f"token_ids out of range [0, {vocab}): min {int(token_ids.min())}, "
                              f"max {int(token_ids.max())}")
         emb = self.lm.backbone.embedding(token_ids)

@@ -8,7 +8,8 @@ Parameter names follow the public checkpoints (state-spaces/mamba, hustvl/Vim) s
 from __future__ import annotations
 
 import math
-from typing import Callable, Optional
+from contextlib import contextmanager
+from typing import Iterator, Optional
 
 import torch
 import torch.nn.functional as F
@@ -16,8 +17,23 @@ from torch import Tensor, nn
 
 from .selective_scan import selective_scan_fn
 
-# Observers of scan shapes (batch, channels, length, d_state); used by `info.py` to count scan FLOPs.
-SCAN_LISTENERS: list[Callable[[int, int, int, int], None]] = []
+# Set by `scan_shapes_only`: a list collecting (batch, channels, length, d_state) of every scan.
+_shape_log: Optional[list[tuple[int, int, int, int]]] = None
+
+
+@contextmanager
+def scan_shapes_only() -> Iterator[list[tuple[int, int, int, int]]]:
+    """Within this block `ssm_scan` records its shape and returns zeros instead of scanning.
+
+    For FLOP counting (`info.py`): dense ops are counted by torch's FlopCounterMode, scans analytically
+    from the recorded shapes, and the model can run on the "meta" device. Outputs are meaningless.
+    """
+    global _shape_log
+    previous, _shape_log = _shape_log, []
+    try:
+        yield _shape_log
+    finally:
+        _shape_log = previous
 
 
 class RMSNorm(nn.Module):
@@ -110,8 +126,9 @@ def ssm_scan(
     delta = torch.einsum("bkrl,kdr->bkdl", dt_in, dt_proj_w).reshape(batch, kd, length)
     if k == 1:
         b_in, c_in = b_in[:, 0], c_in[:, 0]
-    for listener in SCAN_LISTENERS:
-        listener(batch, kd, length, n_state)
+    if _shape_log is not None:
+        _shape_log.append((batch, kd, length, n_state))
+        return torch.zeros_like(xs, dtype=torch.float32)
     return selective_scan_fn(
         xs.contiguous(), delta.contiguous(), -torch.exp(a_log.float()), b_in.contiguous(), c_in.contiguous(),
         d_skip.float(), None if z is None else z.contiguous(), delta_bias=dt_proj_b.float(), delta_softplus=True,

@@ -41,8 +41,9 @@ class VisionMambaEncoder(nn.Module):
         self.patch_embed = PatchEmbed(config.stride, dim)
         self.pos_embed_z = nn.Parameter(torch.zeros(1, config.num_template_tokens, dim))
         self.pos_embed_x = nn.Parameter(torch.zeros(1, config.num_search_tokens, dim))
-        drop = torch.linspace(0, config.drop_path, config.depth).tolist()
-        drop = [0.0] + drop[:-1]  # Vim's inter_dpr: block i gets rate i-1 (its drop acts on the incoming add)
+        # Vim's inter_dpr: rates rise linearly to drop_path; block i gets rate i-1 (it drops the incoming add)
+        rates = [config.drop_path * i / max(config.depth - 1, 1) for i in range(config.depth)]
+        drop = [0.0] + rates[:-1]
         self.layers = nn.ModuleList(
             Block(dim, BiMambaMixer(dim, config.d_state, config.d_conv, config.expand, divide_out=True), p)
             for p in drop
