@@ -22,8 +22,9 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/params/fastdds.xml
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 
+# Only what changes the built types; editing the build tooling does not reinstall over a venv in use.
 VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \
-                   interfaces/vision_msgs/package.xml tools/build_vision_msgs.sh tools/wheel_include_fix.cmake
+                   interfaces/vision_msgs/package.xml
 FAST_SCAN_SRC   := $(wildcard mambatrack_ros/model/selective_scan.py mambatrack_ros/model/csrc/*.cpp)
 
 .PHONY: help test demo venv vision_msgs fast_scan shm-clean clean distclean
