@@ -1,0 +1,106 @@
+"""``mambatrack-eval``: run trackers on a benchmark folder (plain and/or darkened) and write the report.
+
+Example::
+
+    mambatrack-eval --dataset ../shared/data/tracking --tracker mambatrack:tiny \\
+        --tracker nano:../shared/data/models/nanotrack_v2 --tracker mil --protocol both --jobs 2 --out eval_out
+
+Results land in ``OUT/results/<tag>/<tracker>/<seq>.txt`` (rerunning resumes), reports in
+``OUT/report/<tag>/``; ``<tag>`` is the dataset name, ``-dark<seed>`` for the darkened-day protocol and
+``-first<N>`` with ``--max-frames``. The overall tables are also printed to stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from mambatrack_ros.datasets.sequences import Sequence, load_dataset
+from mambatrack_ros.evaluation.report import evaluate_folder, markdown_report, write_report
+from mambatrack_ros.evaluation.runner import RunOptions, run_tracker
+from mambatrack_ros.evaluation.trackers import TrackerSpec, check_available, parse_tracker_spec
+
+log = logging.getLogger("mambatrack_ros.evaluation")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mambatrack-eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, type=Path, help="benchmark root (layout detected) or one sequence")
+    p.add_argument("--dataset-name", default="", help="name for tables and the attribute scheme "
+                   "(UAVDark135, UAVDark70, DarkTrack2021, NAT2021, NAT2021-L); default: the folder's name")
+    p.add_argument("--tracker", action="append", required=True, type=parse_tracker_spec, metavar="SPEC",
+                   help="mambatrack[:CKPT][,enhance=auto|always|never][,device=..][,name=..] | nano[:DIR] | mil | "
+                        "csrt | kcf | results:DIR[,name=..]  (repeat for several)")
+    p.add_argument("--protocol", choices=("plain", "darkened", "both"), default="plain",
+                   help="darkened: frames darkened by datasets.darken with a fixed seed per sequence")
+    p.add_argument("--darken-seed", type=int, default=0, help="base seed of the darkened-day protocol")
+    p.add_argument("--sequences", default="", help="comma-separated subset of sequence names")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each sequence")
+    p.add_argument("--jobs", type=int, default=1, help="sequences tracked in parallel processes")
+    p.add_argument("--invalid-gt", choices=("exclude", "pysot"), default="exclude",
+                   help="frames without a valid ground-truth box: dropped (got10k) or counted as pysot does")
+    p.add_argument("--out", type=Path, default=Path("eval_out"))
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _select(sequences: list[Sequence], names: str) -> list[Sequence]:
+    if not names:
+        return sequences
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    by_name = {s.name: s for s in sequences}
+    unknown = [n for n in wanted if n not in by_name]
+    if unknown:
+        raise ValueError(f"--sequences: unknown {unknown}; the dataset has {sorted(by_name)[:10]}")
+    return [by_name[n] for n in wanted]
+
+
+def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: str, options: RunOptions,
+                 args: argparse.Namespace) -> str:
+    """Run, score and report one protocol; returns its Markdown report."""
+    tag = dataset + (f"-dark{options.darken_seed}" if options.darken_seed is not None else "") + (
+        f"-first{options.max_frames}" if options.max_frames else "")
+    results = args.out / "results" / tag
+    evaluations = []
+    for spec in specs:
+        run_tracker(spec, sequences, results, options, jobs=args.jobs, progress=not args.no_progress)
+        folder = Path(spec.target) if spec.kind == "results" else results / spec.name
+        evaluations.append(evaluate_folder(spec.name, folder, sequences, options.max_frames, args.invalid_gt))
+    title = dataset + (f" (darkened, seed {options.darken_seed})" if options.darken_seed is not None else "")
+    write_report(args.out / "report" / tag, title, evaluations)
+    return markdown_report(title, evaluations, per_sequence=False)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if args.jobs < 1:
+            raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
+        if args.max_frames is not None and args.max_frames < 2:
+            raise ValueError(f"--max-frames must be >= 2, got {args.max_frames}")
+        for spec in args.tracker:
+            check_available(spec)
+        names = [s.name for s in args.tracker]
+        if len(set(names)) != len(names):
+            raise ValueError(f"two trackers share a name in {names}; add ,name=LABEL to one")
+        sequences = _select(load_dataset(args.dataset, args.dataset_name or None), args.sequences)
+        dataset = args.dataset_name or args.dataset.resolve().name
+        seeds = {"plain": [None], "darkened": [args.darken_seed], "both": [None, args.darken_seed]}[args.protocol]
+        for seed in seeds:
+            options = RunOptions(darken_seed=seed, max_frames=args.max_frames)
+            sys.stdout.write(run_protocol(sequences, args.tracker, dataset, options, args) + "\n")
+            sys.stdout.flush()
+    except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
+        print(f"mambatrack-eval: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"reports in {args.out / 'report'}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

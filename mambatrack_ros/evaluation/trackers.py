@@ -1,0 +1,195 @@
+"""Trackers the evaluation can run, named by a short spec string so the CLI and worker processes share it.
+
+Specs (``parse_tracker_spec``):
+
+* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,device=auto|cpu|cuda][,name=LABEL]`` — ours;
+  CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path.
+* ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
+  found in DIR (default: ``$NANOTRACK_DIR``).
+* ``mil`` — ``cv2.TrackerMIL``; ``csrt``, ``kcf`` — need ``opencv-contrib-python``.
+* ``results:DIR[,name=LABEL]`` — per-sequence result files ``DIR/<seq>.txt`` (comma or tab x,y,w,h) of any
+  other tracker; nothing is run.
+
+Specs are frozen dataclasses of plain strings, so they pickle into ``--jobs`` worker processes.
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+Box = tuple[float, float, float, float]
+_OPENCV_KINDS = ("nano", "mil", "csrt", "kcf")
+_ENHANCE = ("auto", "always", "never")
+_OPENCV_SEED = 20250101
+
+
+class SequenceTracker(Protocol):
+    """What the runner drives: initialise on frame 0, then one box per later frame (RGB frames)."""
+
+    def initialize(self, frame: np.ndarray, box: Box, prompt: str) -> None: ...
+
+    def update(self, frame: np.ndarray) -> Box: ...
+
+
+@dataclass(frozen=True)
+class TrackerSpec:
+    kind: str  # "mambatrack", "nano", "mil", "csrt", "kcf", "results"
+    target: str = ""  # checkpoint, ONNX folder or results folder
+    enhance: str = "auto"
+    device: str = "auto"
+    label: str = ""
+
+    @property
+    def name(self) -> str:
+        """Folder and table name of this tracker's results."""
+        if self.label:
+            return self.label
+        if self.kind == "mambatrack":
+            ckpt = Path(self.target or "tiny").stem
+            return f"MambaTrack-{ckpt}" + ("" if self.enhance == "auto" else f"-enh_{self.enhance}")
+        if self.kind == "results":
+            return Path(self.target).name
+        return {"nano": "NanoTrack", "mil": "MIL", "csrt": "CSRT", "kcf": "KCF"}[self.kind]
+
+    @property
+    def runs(self) -> bool:
+        """False for result files of other trackers: those are only scored."""
+        return self.kind != "results"
+
+
+def parse_tracker_spec(text: str) -> TrackerSpec:
+    """``kind[:target][,key=value...]``; a ValueError names the bad part and lists what is accepted."""
+    head, *options = [p.strip() for p in text.split(",")]
+    kind, _, target = head.partition(":")
+    kind = kind.lower()
+    if kind in ("ours", "mamba"):
+        kind = "mambatrack"
+    if kind not in ("mambatrack", "results", *_OPENCV_KINDS):
+        raise ValueError(f"tracker spec {text!r}: unknown tracker {kind!r}; expected mambatrack[:CKPT], "
+                         "nano[:DIR], mil, csrt, kcf or results:DIR")
+    values = {"enhance": "auto", "device": "auto", "name": ""}
+    for opt in options:
+        key, sep, value = opt.partition("=")
+        if not sep or key not in values:
+            raise ValueError(f"tracker spec {text!r}: bad option {opt!r}; expected enhance=, device= or name=")
+        values[key] = value
+    if values["enhance"] not in _ENHANCE:
+        raise ValueError(f"tracker spec {text!r}: enhance must be one of {_ENHANCE}, got {values['enhance']!r}")
+    if kind == "results" and not target:
+        raise ValueError(f"tracker spec {text!r}: results needs a folder, e.g. results:runs/SiamAPN")
+    if kind == "nano" and not target:
+        target = os.environ.get("NANOTRACK_DIR", "")
+    return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"])
+
+
+def nanotrack_files(folder: str | Path) -> tuple[Path, Path]:
+    """The (backbone, head) ONNX pair in ``folder``."""
+    folder = Path(folder)
+    if not str(folder) or not folder.is_dir():
+        raise FileNotFoundError(f"NanoTrack folder {str(folder)!r} not found: pass nano:DIR or set NANOTRACK_DIR "
+                                "to a folder with the backbone and head ONNX files")
+    backbone = sorted(folder.glob("*backbone*.onnx"))
+    head = sorted(folder.glob("*head*.onnx"))
+    if not backbone or not head:
+        raise FileNotFoundError(f"{folder}: expected *backbone*.onnx and *head*.onnx (NanoTrack v2)")
+    return backbone[0], head[0]
+
+
+def _int_rect(box: Box) -> tuple[int, int, int, int]:
+    x, y, w, h = box
+    return (int(round(x)), int(round(y)), max(1, int(round(w))), max(1, int(round(h))))
+
+
+class OpenCVTracker:
+    """An OpenCV tracker behind the runner's interface; keeps the last box when the tracker reports failure."""
+
+    def __init__(self, spec: TrackerSpec) -> None:
+        self._factory = _opencv_factory(spec)
+        self._tracker = None
+        self._box: Box = (0.0, 0.0, 0.0, 0.0)
+
+    def initialize(self, frame: np.ndarray, box: Box, prompt: str = "") -> None:
+        _seed_c_rand()
+        self._tracker = self._factory()
+        cv2.setRNGSeed(_OPENCV_SEED)
+        self._tracker.init(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), _int_rect(box))
+        self._box = tuple(float(v) for v in box)  # type: ignore[assignment]
+
+    def update(self, frame: np.ndarray) -> Box:
+        if self._tracker is None:
+            raise RuntimeError("update() before initialize()")
+        ok, rect = self._tracker.update(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        if ok:
+            self._box = tuple(float(v) for v in rect)  # type: ignore[assignment]
+        return self._box
+
+
+def _seed_c_rand() -> None:
+    """Reseed C ``rand()`` before each sequence: OpenCV's MIL draws its features and samples from it (and
+    from ``cv::theRNG``, reseeded after create), so without this a sequence's result would depend on what
+    the same process ran before, and ``--jobs`` or a resumed run would change the numbers."""
+    try:
+        ctypes.CDLL(None).srand(_OPENCV_SEED)
+    except (OSError, AttributeError, TypeError):  # no C runtime symbols in this process (Windows)
+        log.debug("cannot seed C rand(); MIL results may vary with run order")
+
+
+def _opencv_factory(spec: TrackerSpec):
+    if spec.kind == "nano":
+        backbone, head = nanotrack_files(spec.target)
+
+        def make_nano():
+            params = cv2.TrackerNano_Params()
+            params.backbone, params.neckhead = str(backbone), str(head)
+            return cv2.TrackerNano.create(params)
+        return make_nano
+    if spec.kind == "mil":
+        return cv2.TrackerMIL.create
+    name = {"csrt": "TrackerCSRT", "kcf": "TrackerKCF"}[spec.kind]
+    for owner in (cv2, getattr(cv2, "legacy", None)):
+        cls = getattr(owner, name, None) if owner is not None else None
+        if cls is not None:
+            return cls.create
+    raise RuntimeError(f"{spec.kind.upper()} needs opencv-contrib-python (cv2.{name} is missing in OpenCV "
+                       f"{cv2.__version__})")
+
+
+class MambaTrackRunner:
+    """Our tracker; the network is loaded once per process and reused across sequences."""
+
+    def __init__(self, spec: TrackerSpec) -> None:
+        from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig  # torch only where it is needed
+
+        self._tracker = Tracker(TrackerConfig(checkpoint=spec.target or "tiny", device=spec.device,
+                                              enhance_mode=spec.enhance))
+
+    def initialize(self, frame: np.ndarray, box: Box, prompt: str = "") -> None:
+        self._tracker.reset()
+        self._tracker.initialize(frame, box, prompt=prompt)
+
+    def update(self, frame: np.ndarray) -> Box:
+        return tuple(float(v) for v in self._tracker.update(frame).box)  # type: ignore[return-value]
+
+
+def build_tracker(spec: TrackerSpec) -> SequenceTracker:
+    if spec.kind == "mambatrack":
+        return MambaTrackRunner(spec)
+    if spec.kind in _OPENCV_KINDS:
+        return OpenCVTracker(spec)
+    raise ValueError(f"tracker {spec.name!r} ({spec.kind}) has result files only; it cannot be run")
+
+
+def check_available(spec: TrackerSpec) -> None:
+    """Fail fast in the parent process (missing ONNX files, missing contrib, missing results folder)."""
+    if spec.kind in _OPENCV_KINDS:
+        _opencv_factory(spec)
+    elif spec.kind == "results" and not Path(spec.target).is_dir():
+        raise FileNotFoundError(f"results folder {spec.target!r} not found (expected <seq>.txt files)")

@@ -1,0 +1,134 @@
+"""Running trackers: specs, result files, resume, parallel jobs, darkened protocol, the CLI end to end."""
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mambatrack_ros.datasets.sequences import load_dataset
+from mambatrack_ros.evaluation import cli
+from mambatrack_ros.evaluation.runner import RunOptions, result_path, run_tracker, sequence_seed
+from mambatrack_ros.evaluation.trackers import check_available, parse_tracker_spec
+
+NANO_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "models" / "nanotrack_v2"
+
+
+def _moving_square(root: Path, name: str, n: int = 6) -> None:
+    """A textured background and a bright square moving 3 px per frame: easy for MIL."""
+    rng = np.random.default_rng(len(name))
+    background = rng.integers(0, 90, (90, 120, 3), dtype=np.uint8)
+    (root / name / "img").mkdir(parents=True)
+    rows = []
+    for i in range(n):
+        frame = background.copy()
+        x, y = 30 + 3 * i, 30 + i
+        frame[y:y + 20, x:x + 20] = (40, 200, 240)
+        frame[y + 5:y + 15, x + 5:x + 15] = (250, 250, 250)
+        cv2.imwrite(str(root / name / "img" / f"{i + 1:04d}.png"), frame)
+        rows.append(f"{x},{y},20,20")
+    (root / name / "groundtruth_rect.txt").write_text("\n".join(rows) + "\n")
+
+
+@pytest.fixture
+def dataset(tmp_path: Path) -> Path:
+    root = tmp_path / "squares"
+    for name in ("s1", "s2"):
+        _moving_square(root, name)
+    return root
+
+
+def test_tracker_specs_parse_and_name() -> None:
+    ours = parse_tracker_spec("mambatrack:tiny,enhance=never,device=cpu")
+    assert (ours.kind, ours.target, ours.enhance, ours.device) == ("mambatrack", "tiny", "never", "cpu")
+    assert ours.name == "MambaTrack-tiny-enh_never"
+    assert parse_tracker_spec("ours:/x/y/paper_v2.pt").name == "MambaTrack-paper_v2"
+    assert parse_tracker_spec("mil").name == "MIL"
+    ext = parse_tracker_spec("results:/data/SiamAPN,name=SiamAPN++")
+    assert ext.name == "SiamAPN++" and not ext.runs
+    with pytest.raises(ValueError, match="unknown tracker 'siamfc'"):
+        parse_tracker_spec("siamfc")
+    with pytest.raises(ValueError, match="enhance must be one of"):
+        parse_tracker_spec("mambatrack,enhance=maybe")
+    with pytest.raises(ValueError, match="bad option 'fast'"):
+        parse_tracker_spec("mil,fast")
+    with pytest.raises(FileNotFoundError, match="NanoTrack folder"):
+        check_available(parse_tracker_spec("nano:/nonexistent"))
+
+
+def test_contrib_trackers_need_contrib() -> None:
+    if hasattr(cv2, "TrackerCSRT") or hasattr(getattr(cv2, "legacy", None), "TrackerCSRT"):
+        check_available(parse_tracker_spec("csrt"))
+    else:
+        with pytest.raises(RuntimeError, match="opencv-contrib-python"):
+            check_available(parse_tracker_spec("csrt"))
+
+
+def test_run_writes_results_and_resumes(dataset: Path, tmp_path: Path) -> None:
+    seqs = load_dataset(dataset)
+    spec = parse_tracker_spec("mil")
+    out = tmp_path / "results"
+    assert run_tracker(spec, seqs, out, progress=False) == ["s1", "s2"]
+    boxes = np.loadtxt(result_path(out, "MIL", "s1"), delimiter=",")
+    assert boxes.shape == (6, 4)
+    np.testing.assert_array_equal(boxes[0], seqs[0].gt[0])
+    assert np.abs(boxes[-1, :2] - seqs[0].gt[-1, :2]).max() < 8  # MIL follows the square
+    assert (out / "MIL" / "times" / "s1_time.txt").is_file()
+    assert run_tracker(spec, seqs, out, progress=False) == []  # all done: resumes to nothing
+    result_path(out, "MIL", "s2").unlink()
+    assert run_tracker(spec, seqs, out, progress=False) == ["s2"]
+    # A prefix run is its own result set: six rows do not satisfy a 3-frame run's check, and vice versa.
+    short = tmp_path / "short"
+    assert run_tracker(spec, seqs, short, RunOptions(max_frames=3), progress=False) == ["s1", "s2"]
+    assert len(np.loadtxt(result_path(short, "MIL", "s1"), delimiter=",")) == 3
+
+
+def test_parallel_jobs_match_serial_and_darkening_is_seeded(dataset: Path, tmp_path: Path) -> None:
+    seqs = load_dataset(dataset)
+    spec = parse_tracker_spec("mil")
+    dark = RunOptions(darken_seed=5)
+    run_tracker(spec, seqs, tmp_path / "serial", dark, jobs=1, progress=False)
+    run_tracker(spec, seqs, tmp_path / "pool", dark, jobs=2, progress=False)
+    for s in ("s1", "s2"):
+        assert result_path(tmp_path / "serial", "MIL", s).read_text() == \
+            result_path(tmp_path / "pool", "MIL", s).read_text()
+    assert sequence_seed(5, "s1") == sequence_seed(5, "s1") != sequence_seed(6, "s1")
+
+
+def test_cli_end_to_end_on_fixture(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "eval"
+    assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--protocol", "both", "--out", str(out),
+                     "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "## squares\n" in printed and "## squares (darkened, seed 0)" in printed and "| MIL |" in printed
+    for tag in ("squares", "squares-dark0"):
+        assert (out / "report" / tag / "success.png").is_file()
+        assert (out / "report" / tag / "report.md").is_file()
+    # Result files of another tracker are scored without running anything.
+    assert cli.main(["--dataset", str(dataset), "--tracker", f"results:{out / 'results' / 'squares' / 'MIL'},"
+                     "name=Copy", "--out", str(tmp_path / "ext"), "--no-progress"]) == 0
+    assert "| Copy |" in capsys.readouterr().out
+
+
+def test_cli_errors_are_one_line(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["--dataset", str(tmp_path / "nope"), "--tracker", "mil", "--out", str(tmp_path)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--sequences", "zz", "--out",
+                     str(tmp_path)]) == 2
+    assert "unknown ['zz']" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not NANO_DIR.is_dir(), reason="NanoTrack ONNX files not in ../shared/data")
+def test_end_to_end_shared_tracking_with_nanotrack(shared_data: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "eval"
+    rc = cli.main(["--dataset", str(shared_data / "tracking"), "--tracker", f"nano:{NANO_DIR}",
+                   "--sequences", "otb_Crossing,uav123_10fps_wakeboard7", "--max-frames", "12",
+                   "--out", str(out), "--no-progress"])
+    assert rc == 0
+    assert "| NanoTrack |" in capsys.readouterr().out
+    boxes = np.loadtxt(out / "results" / "tracking-first12" / "NanoTrack" / "otb_Crossing.txt", delimiter=",")
+    gt = load_dataset(shared_data / "tracking" / "otb_Crossing")[0].gt[:12]
+    centre_err = np.linalg.norm((boxes[:, :2] + boxes[:, 2:] / 2) - (gt[:, :2] + gt[:, 2:] / 2), axis=1)
+    assert centre_err.max() < 20, centre_err  # a real tracker follows the pedestrian for 12 frames
+    assert os.path.getsize(out / "report" / "tracking-first12" / "precision.png") > 1000
