@@ -11,6 +11,7 @@ VENV   := $(CURDIR)/.venv
 VPY    := $(VENV)/bin/python
 STAMPS := $(VENV)/.stamps
 PYTEST_ARGS ?=
+DEMO_ARGS ?=
 
 # DDS stays on this machine, with the shared-memory profile (1 MB camera frames otherwise go over UDP).
 # A random domain per make run, unless you set one (e.g. `make demo ROS_DOMAIN_ID=0` to watch it).
@@ -31,7 +32,7 @@ FAST_SCAN_SRC   := $(wildcard mambatrack_ros/model/selective_scan.py mambatrack_
 
 help:
 	@echo "make test         set up .venv if needed, then run the test suite (PYTEST_ARGS=... to narrow it)"
-	@echo "make demo         set up .venv if needed, then run the embedded demo (mambatrack-demo)"
+	@echo "make demo         set up .venv if needed, then run the embedded demo (DEMO_ARGS=... passes options)"
 	@echo "make venv         only the set-up: .venv, vision_msgs, package, scan kernel"
 	@echo "make vision_msgs  build vision_msgs into .venv unless it already imports"
 	@echo "make shm-clean    remove Fast DDS shared-memory files left by crashed processes"
@@ -44,7 +45,7 @@ test: venv
 demo: venv
 	@$(VPY) -c "import importlib.util as u, sys; sys.exit(u.find_spec('mambatrack_ros.bag.demo') is None)" || \
 	  { echo "make demo: mambatrack_ros.bag.demo is not in this checkout yet (issue 5), nothing to run" >&2; exit 1; }
-	$(VENV)/bin/mambatrack-demo
+	$(VENV)/bin/mambatrack-demo $(DEMO_ARGS)
 
 venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs $(STAMPS)/fast_scan
 
