@@ -47,6 +47,7 @@ class Collector:
         self._items: deque[tuple[int, Any]] = deque(maxlen=maxlen)
         self._cond = threading.Condition()
         self.total = 0
+        self.subscription: Any = None
 
     def _on_message(self, msg: Any) -> None:
         with self._cond:
@@ -120,8 +121,11 @@ class RosClient:
 
     def collect(self, msg_type: type, topic: str, qos: QoSProfile | int = 10, maxlen: int = 1000) -> Collector:
         collector = Collector(maxlen)
-        self.node.create_subscription(msg_type, topic, collector._on_message, qos)
+        collector.subscription = self.node.create_subscription(msg_type, topic, collector._on_message, qos)
         return collector
+
+    def stop_collecting(self, collector: Collector) -> None:
+        self.node.destroy_subscription(collector.subscription)
 
     def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 15.0) -> None:
         wait_until(lambda: publisher.get_subscription_count() >= count, timeout,
@@ -213,3 +217,31 @@ class NodeProcess:
                 self.proc.wait(5.0)
         self._log.close()
         return self.proc.returncode
+
+
+def random_checkpoint(directory: Path, preset: str = "tiny", seed: int = 0) -> str:
+    """A random-weight checkpoint, so node tests do not depend on trained weights."""
+    import torch
+
+    from mambatrack_ros.model.checkpoint import save_checkpoint
+    from mambatrack_ros.model.mambatrack import build_model
+    from mambatrack_ros.model.presets import get_preset
+
+    torch.manual_seed(seed)
+    path = Path(directory) / f"{preset}_random.pt"
+    save_checkpoint(path, build_model(get_preset(preset)))
+    return str(path)
+
+
+def moving_square(i: int, height: int = 240, width: int = 320) -> "np.ndarray":
+    """A textured RGB frame with a bright 40x40 square (at x = 60 + 4i, y = 100 in 320x240 units)."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(7)
+    frame = rng.integers(20, 90, (240, 320, 3), dtype=np.uint8)
+    x = 60 + 4 * i
+    frame[100:140, x:x + 40] = (230, 200, 60)
+    if (height, width) != (240, 320):
+        frame = cv2.resize(frame, (width, height), interpolation=cv2.INTER_NEAREST)
+    return frame

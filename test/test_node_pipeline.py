@@ -10,31 +10,17 @@ from mambatrack_ros.node.pipeline import InputError, TrackingPipeline, check_box
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
 from msg_adapters import ImageFormatError, image_to_rgb, make_header, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
+from ros_helpers import moving_square, random_checkpoint
 
 H, W = 240, 320
 
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory) -> str:
-    import torch
-
-    from mambatrack_ros.model.checkpoint import save_checkpoint
-    from mambatrack_ros.model.mambatrack import build_model
-    from mambatrack_ros.model.presets import get_preset
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ckpt") / "tiny_random.pt"
-    save_checkpoint(path, build_model(get_preset("tiny")))
-    return str(path)
+    return random_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
-def scene(i: int) -> np.ndarray:
-    """Textured background with a bright square moving right."""
-    rng = np.random.default_rng(7)
-    frame = rng.integers(20, 90, (H, W, 3), dtype=np.uint8)
-    x = 60 + 4 * i
-    frame[100:140, x:x + 40] = (230, 200, 60)
-    return frame
+scene = moving_square
 
 
 def test_prompt_and_box_checks():

@@ -1,0 +1,351 @@
+"""The live node in its own process, driven over real DDS from this process (random-weight tiny model).
+
+One node process serves the whole module (start-up loads torch and the model); tests run in file order and
+the last one stops it with SIGINT.
+"""
+from __future__ import annotations
+
+import statistics
+import time
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image, RegionOfInterest
+from std_msgs.msg import String
+from std_srvs.srv import SetBool, Trigger
+from vision_msgs.msg import Detection2DArray
+
+from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns
+from msg_adapters.detections import detections_to_tracks
+from msg_adapters.diagnostics import read_diagnostics
+from ros_helpers import REPO, NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
+
+H, W = 240, 320
+PROMPT = "yellow box"
+ROI = (60.0, 100.0, 40.0, 40.0)
+BEST_EFFORT = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+RELIABLE = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+LATCHED = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class Harness:
+    """The test side of the conversation with one node process."""
+
+    def __init__(self, client: RosClient, proc: NodeProcess, prompt_pub) -> None:
+        self.client, self.proc, self.prompt_pub = client, proc, prompt_pub
+        self.camera = client.publisher(Image, "image", BEST_EFFORT)
+        self.roi_pub = client.publisher(RegionOfInterest, "init_roi", RELIABLE)
+        self.detections = client.collect(Detection2DArray, "detections", RELIABLE, maxlen=5000)
+        self.diagnostics = client.collect(DiagnosticArray, "/diagnostics", RELIABLE, maxlen=50)
+        self.sent: set[int] = set()
+        self._frame = 0
+
+    def image(self, stamp: int | None = None, frame=None) -> Image:
+        self._frame += 1
+        stamp = time.time_ns() if stamp is None else stamp
+        self.sent.add(stamp)
+        return rgb_to_image(moving_square(self._frame % 40) if frame is None else frame, make_header(stamp, "camera"))
+
+    def result(self, msg: Image, publisher=None, timeout: float = 90.0) -> Detection2DArray:
+        """Publish ``msg`` (again every 3 s: best effort may lose it) until its detections come back."""
+        publisher = publisher or self.camera
+        stamp = stamp_ns(msg.header)
+        deadline = time.monotonic() + timeout
+        while True:
+            publisher.publish(msg)
+            try:
+                return self.detections.wait_for(lambda d: stamp_ns(d.header) == stamp, 3.0,
+                                                what=f"detections stamped {stamp}")
+            except AssertionError:
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"no detections for stamp {stamp} in {timeout} s\n"
+                                         f"{self.proc.log_text()[-3000:]}") from None
+
+    def tracking(self, timeout: float = 90.0) -> Detection2DArray:
+        """Send frames until one comes back with a detection (the ROI may land one frame late)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            out = self.result(self.image())
+            if out.detections:
+                return out
+        raise AssertionError("no non-empty detections")
+
+    def start(self, box=ROI) -> Detection2DArray:
+        self.roi_pub.publish(box_to_roi(box))
+        return self.tracking()
+
+    def set_parameter(self, name: str, value) -> tuple[bool, str]:
+        kinds = {bool: (ParameterType.PARAMETER_BOOL, "bool_value"),
+                 str: (ParameterType.PARAMETER_STRING, "string_value"),
+                 float: (ParameterType.PARAMETER_DOUBLE, "double_value"),
+                 int: (ParameterType.PARAMETER_INTEGER, "integer_value")}
+        kind, field = kinds[type(value)]
+        request = SetParameters.Request(parameters=[ParameterMsg(
+            name=name, value=ParameterValue(type=kind, **{field: value}))])
+        (result,) = self.client.call(SetParameters, "/mambatrack/set_parameters", request, timeout=60).results
+        return result.successful, result.reason
+
+    def status(self, predicate, timeout: float = 30.0):
+        """The first diagnostics status of our node satisfying ``predicate``."""
+        def match(msg):
+            return any("mambatrack" in s.name and predicate(s) for s in read_diagnostics(msg))
+        msg = self.diagnostics.wait_for(match, timeout, what="matching diagnostics")
+        return next(s for s in read_diagnostics(msg) if "mambatrack" in s.name)
+
+
+@pytest.fixture(scope="module")
+def harness(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("node")
+    checkpoint = random_checkpoint(tmp)
+    with RosClient("mambatrack_test") as client:
+        prompt_pub = client.publisher(String, "prompt", LATCHED)
+        prompt_pub.publish(make_string(PROMPT))  # before the node exists: must still reach it
+        proc = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "--params-file",
+                            str(REPO / "params" / "mambatrack.yaml"), "-p", f"checkpoint:={checkpoint}",
+                            "-p", "device:=cpu", "-p", "score_threshold:=0.0", "-p", "diagnostics_period:=0.5"],
+                           tmp / "node.log")
+        try:
+            proc.wait_for_log(r"mambatrack ready", timeout=180)
+            h = Harness(client, proc, prompt_pub)
+            client.wait_for_subscribers(h.camera)
+            client.wait_for_subscribers(h.roi_pub)
+            client.wait_for_publishers("detections")
+            yield h
+        finally:
+            proc.stop()
+
+
+def test_prompt_published_before_the_node_started_is_received(harness):
+    harness.proc.wait_for_log(rf"prompt set: '{PROMPT}'", timeout=60)
+
+
+def test_best_effort_camera_gets_detections_with_the_image_header(harness):
+    out = harness.start()
+    assert out.header.frame_id == "camera" and stamp_ns(out.header) in harness.sent
+    (track,) = detections_to_tracks(out)
+    assert track.class_id == PROMPT and track.track_id == "1" and 0.0 <= track.score <= 1.0
+    x, y, w, h = track.box
+    assert 0 <= x and 0 <= y and x + w <= W + 1e-6 and y + h <= H + 1e-6 and w > 0 and h > 0
+    for msg in harness.detections.messages:  # every output belongs to an image we sent, header copied
+        assert stamp_ns(msg.header) in harness.sent and msg.header.frame_id == "camera"
+        assert all(stamp_ns(d.header) == stamp_ns(msg.header) for d in msg.detections)
+
+
+def test_reliable_camera_also_matches(harness):
+    reliable_camera = harness.client.publisher(Image, "image",
+                                               QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+    harness.client.wait_for_subscribers(reliable_camera)
+    assert harness.result(harness.image(), publisher=reliable_camera).detections
+    harness.client.node.destroy_publisher(reliable_camera)
+
+
+def test_debug_and_enhanced_images_carry_the_image_header(harness):
+    debug = harness.client.collect(Image, "debug_image", RELIABLE, maxlen=20)
+    enhanced = harness.client.collect(Image, "enhanced_image", RELIABLE, maxlen=20)
+    try:
+        def both(stamp):
+            return any(stamp_ns(m.header) == stamp for m in debug.messages) and \
+                any(stamp_ns(m.header) == stamp for m in enhanced.messages)
+        deadline = time.monotonic() + 90
+        while True:  # the node computes them only once it has seen our subscriptions
+            msg = harness.image()
+            harness.result(msg)
+            stamp = stamp_ns(msg.header)
+            try:
+                wait_until(lambda: both(stamp), 3.0, what="debug and enhanced images")
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "no debug/enhanced images"
+        d = next(m for m in debug.messages if stamp_ns(m.header) == stamp)
+        e = next(m for m in enhanced.messages if stamp_ns(m.header) == stamp)
+        assert (d.height, d.width, d.header.frame_id) == (H, W, "camera")
+        assert (e.height, e.width, e.header.frame_id) == (256, 256, "camera")
+    finally:
+        harness.client.stop_collecting(debug)
+        harness.client.stop_collecting(enhanced)
+
+
+def test_disable_stops_output_and_enable_resumes(harness):
+    response = harness.client.call(SetBool, "enable", SetBool.Request(data=False))
+    assert response.success, response.message
+    stamps = []
+    for _ in range(5):
+        msg = harness.image()
+        stamps.append(stamp_ns(msg.header))
+        harness.camera.publish(msg)
+        time.sleep(0.3)
+    time.sleep(2.0)
+    assert not [m for m in harness.detections.messages if stamp_ns(m.header) in stamps]
+    assert harness.client.call(SetBool, "enable", SetBool.Request(data=True)).success
+    assert harness.result(harness.image()).detections
+
+
+def test_reset_goes_idle_until_the_next_roi(harness):
+    before = detections_to_tracks(harness.tracking())[0].track_id
+    response = harness.client.call(Trigger, "reset", Trigger.Request())
+    assert response.success
+    wait_until(lambda: not harness.result(harness.image()).detections, 60, interval=0, what="idle after reset")
+    after = detections_to_tracks(harness.start())[0].track_id
+    assert after != before
+
+
+def _bad_image(**fields) -> Image:
+    base = dict(height=H, width=W, encoding="rgb8", step=W * 3, data=bytes(H * W * 3))
+    base.update(fields)
+    return Image(header=make_header(time.time_ns(), "camera"), **base)
+
+
+BAD_IMAGES = {
+    "unsupported encoding": (dict(encoding="32FC1", step=W * 4, data=bytes(H * W * 4)),
+                             r"image ignored: sensor_msgs/Image.encoding = '32FC1'"),
+    "data shorter than height*step": (dict(data=bytes(H * W * 3 - 10)),
+                                      r"image ignored: sensor_msgs/Image.data = .*shorter than height \* step"),
+    "zero-size image": (dict(height=0, data=b""), r"image ignored: sensor_msgs/Image.height = 0"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_IMAGES))
+def test_bad_image_warns_and_tracking_continues(harness, case):
+    fields, pattern = BAD_IMAGES[case]
+    track_id = detections_to_tracks(harness.tracking())[0].track_id
+    mark = harness.proc.mark()
+    bad = _bad_image(**fields)
+    deadline = time.monotonic() + 60
+    while True:  # best effort: resend until the node has seen it
+        harness.camera.publish(bad)
+        try:
+            harness.proc.wait_for_log(pattern, timeout=3, start=mark)
+            break
+        except AssertionError:
+            assert time.monotonic() < deadline, harness.proc.log_text(mark)
+    (track,) = detections_to_tracks(harness.result(harness.image()))
+    assert track.track_id == track_id and track.class_id == PROMPT
+
+
+@pytest.mark.parametrize("case,pattern", [
+    ("roi outside the image", r"ROI \(5000.0, 10.0, 20.0, 20.0\) lies outside the 320x240 image"),
+    ("empty prompt", r"prompt topic: prompt is empty"),
+    ("100 kB prompt", r"prompt topic: prompt has 100000 characters, more than max_prompt_length=1000"),
+])
+def test_bad_command_warns_and_tracking_continues(harness, case, pattern):
+    track_id = detections_to_tracks(harness.tracking())[0].track_id
+    mark = harness.proc.mark()
+    if case == "roi outside the image":
+        harness.roi_pub.publish(box_to_roi((5000.0, 10.0, 20.0, 20.0)))
+    else:
+        harness.prompt_pub.publish(make_string("   " if case == "empty prompt" else "x" * 100_000))
+    out = harness.tracking()  # the ROI is checked against the next frame
+    harness.proc.wait_for_log(pattern, timeout=30, start=mark)
+    (track,) = detections_to_tracks(out if case != "roi outside the image" else harness.tracking())
+    assert track.track_id == track_id and track.class_id == PROMPT
+
+
+def test_parameters_are_validated_and_applied_at_run_time(harness):
+    ok, reason = harness.set_parameter("score_threshold", 2.0)
+    assert not ok and "score_threshold" in reason
+    ok, reason = harness.set_parameter("image_reliability", "sometimes")
+    assert not ok and "image_reliability" in reason
+    ok, reason = harness.set_parameter("checkpoint", "/nonexistent/model.pt")
+    assert not ok and "/nonexistent/model.pt" in reason
+    ok, reason = harness.set_parameter("lost_frames", 0)
+    assert not ok and "lost_frames" in reason
+    mark = harness.proc.mark()
+    ok, reason = harness.set_parameter("enhance_mode", "never")
+    assert ok, reason
+    harness.proc.wait_for_log(r"parameters applied: enhance_mode", timeout=10, start=mark)
+    assert harness.tracking().detections
+    assert harness.status(lambda s: s.values.get("enhancer") == "off").values["device"] == "cpu"
+
+
+def test_diagnostics_report_state_rate_latency_drops_device(harness):
+    harness.tracking()
+    status = harness.status(lambda s: s.values.get("state") == "tracking" and s.values.get("latency_ms_mean"))
+    assert status.level == "ok" and status.hardware_id == "cpu"
+    for key in ("rate_hz", "frames_dropped", "frames_processed", "enhancer", "device", "track_id", "prompt"):
+        assert key in status.values
+    assert int(status.values["frames_processed"]) > 0 and float(status.values["latency_ms_mean"]) > 0
+
+
+def test_use_sim_time_stamps_and_latency_follow_the_ros_clock(harness):
+    clock = harness.client.publisher(Clock, "/clock", RELIABLE)
+    sim_ns = 1_000 * 10**9
+    ok, reason = harness.set_parameter("use_sim_time", True)
+    assert ok, reason
+    try:
+        harness.client.wait_for_subscribers(clock)
+        deadline = time.monotonic() + 90
+        while True:  # latency = sim now - stamp = exactly 100 ms of ROS time, however long the work takes
+            clock.publish(Clock(clock=make_header(sim_ns).stamp))
+            harness.result(harness.image(stamp=sim_ns - 100_000_000))
+            try:
+                status = harness.status(lambda s: s.values.get("latency_ms_max") == "100"
+                                        and s.values.get("latency_ms_mean") == "100", timeout=2)  # all 100
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "no diagnostics with sim-time latency"
+        assert stamp_ns(harness.diagnostics.messages[-1].header) == sim_ns  # stamped with ROS time, not wall
+    finally:
+        assert harness.set_parameter("use_sim_time", False)[0]
+        harness.client.node.destroy_publisher(clock)
+
+
+def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
+    """60 Hz of 1920x1080 rgb8 for 10 s: the node must drop, not queue."""
+    big_h, big_w = 1080, 1920
+    frame = moving_square(0, big_h, big_w)
+    harness.start((360.0, 450.0, 240.0, 180.0))
+    msg = harness.image(frame=frame)
+    harness.result(msg)
+    rss0 = harness.proc.rss_bytes()
+    before = harness.status(lambda s: True).values
+    dropped0, received0 = int(before["frames_dropped"]), int(before["frames_received"])
+    flood: set[int] = set()
+    rss_max, start = rss0, time.monotonic()
+    next_rss = start
+    for k in range(600):
+        tick = start + k / 60.0
+        time.sleep(max(0.0, tick - time.monotonic()))
+        msg.header = make_header(time.time_ns(), "camera")
+        flood.add(stamp_ns(msg.header))
+        harness.camera.publish(msg)
+        if time.monotonic() >= next_rss:
+            rss_max, next_rss = max(rss_max, harness.proc.rss_bytes()), next_rss + 0.5
+    elapsed = time.monotonic() - start
+    time.sleep(3.0)
+    rss_max = max(rss_max, harness.proc.rss_bytes())
+    got = sorted((stamp_ns(m.header), t) for t, m in harness.detections.timed if stamp_ns(m.header) in flood)
+    latencies = [(t - s) / 1e9 for s, t in got]
+    gaps = [(b - a) / 1e9 for (a, _), (b, _) in zip(got, got[1:])]
+    after = harness.status(lambda s: int(s.values["frames_dropped"]) > dropped0, timeout=10).values
+    dropped, received = int(after["frames_dropped"]) - dropped0, int(after["frames_received"]) - received0
+    print(f"\nflood: published {len(flood)} in {elapsed:.1f} s, node received {received}, dropped in the mailbox "
+          f"{dropped}, results {len(got)}, "
+          f"latency median {statistics.median(latencies):.3f} s max {max(latencies):.3f} s, "
+          f"RSS {rss0 / 2**20:.0f} -> max {rss_max / 2**20:.0f} MiB")
+    assert len(got) >= 3, "the node stopped producing results under load"
+    assert dropped > 0 and len(got) < len(flood)
+    assert rss_max - rss0 < 300 * 2**20, "memory grew with the flood"
+    period = max(gaps)  # the slowest processing step seen
+    assert max(latencies) < max(3.0, 3.0 * period), "latency is larger than a few processing steps"
+    third = max(1, len(latencies) // 3)
+    assert statistics.mean(latencies[-third:]) < statistics.mean(latencies[:third]) + period + 0.5, "latency grew"
+
+
+def test_bad_start_parameters_exit_with_the_reason(tmp_path):
+    proc = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", "score_threshold:=5.0",
+                        "-r", "__node:=mambatrack_bad"], tmp_path / "bad.log")
+    proc.proc.wait(120)
+    assert proc.stop() == 1
+    assert "cannot start" in proc.log_text() and "score_threshold" in proc.log_text()
+
+
+def test_sigint_shuts_down_cleanly(harness):
+    assert harness.proc.stop() == 0
+    log = harness.proc.log_text()
+    assert "mambatrack stopped" in log and "Traceback" not in log
