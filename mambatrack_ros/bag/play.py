@@ -1,0 +1,187 @@
+"""``mambatrack-play BAG``: publish a bag onto the live ROS graph at its recorded rate, like ``ros2 bag play``.
+
+Messages go out as their recorded CDR bytes (no decoding), paced by their record times divided by
+``--rate``, with /clock (rosgraph_msgs/Clock) so nodes started with ``use_sim_time:=true`` run on bag
+time. QoS: reliable, keep-last 10 (as ``ros2 bag play`` offers by default), ``--best-effort`` for the image
+topics; String and RegionOfInterest topics are offered transient-local (latched), so a node that asks for
+a latched prompt (our node does) matches, and one that subscribes late still gets the last prompt.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from rosgraph_msgs.msg import Clock
+
+from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, message_class
+from msg_adapters import stamp_to_time
+
+log = logging.getLogger(__name__)
+
+LATCHED_TYPES = (T.STRING_TYPE, T.ROI_TYPE)
+
+
+def publisher_qos(msgtype: str, best_effort_images: bool = False) -> QoSProfile:
+    if msgtype in LATCHED_TYPES:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    reliability = (ReliabilityPolicy.BEST_EFFORT if best_effort_images and msgtype in T.IMAGE_TYPES
+                   else ReliabilityPolicy.RELIABLE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=reliability,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+@dataclass
+class PlayStats:
+    published: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0
+    max_lag_ms: float = 0.0
+    """Largest delay of a publish behind its schedule (the machine could not keep up when large)."""
+
+
+class BagPlayer:
+    """Publishes a bag's messages from ``node``; ``play()`` blocks until done or ``stop()``.
+
+    ``remap`` renames topics (bag name -> graph name). ``on_publish(message, wall_ns)`` is called right
+    after each publish, e.g. to measure end-to-end latency against the node's outputs.
+    """
+
+    def __init__(self, node: Node, reader: BagReader, *, rate: float = 1.0, topics: Sequence[str] | None = None,
+                 remap: dict[str, str] | None = None, clock: bool = True, clock_hz: float = 40.0,
+                 best_effort_images: bool = False) -> None:
+        if not rate > 0:
+            raise ValueError(f"rate={rate!r}: must be > 0")
+        if clock and not clock_hz > 0:
+            raise ValueError(f"clock_hz={clock_hz!r}: must be > 0")
+        self.node, self.reader, self.rate = node, reader, float(rate)
+        chosen = list(reader.topics) if topics is None else list(topics)
+        for topic in chosen:
+            reader.require(topic)
+        self.topics = chosen
+        self.remap = dict(remap or {})
+        self._stop = threading.Event()
+        self._clock_period = 1.0 / clock_hz if clock else None
+        self._clock_pub = node.create_publisher(Clock, "/clock", 10) if clock else None
+        self._pubs = {t: node.create_publisher(message_class(reader.topics[t]), self.remap.get(t, t),
+                                               publisher_qos(reader.topics[t], best_effort_images))
+                      for t in chosen}
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def wait_for_subscribers(self, timeout: float, topics: Sequence[str] | None = None) -> list[str]:
+        """Wait until each of ``topics`` (default: all played) has a subscriber; returns those still without."""
+        wanted = list(topics) if topics is not None else list(self._pubs)
+        deadline = time.monotonic() + timeout
+        while True:
+            missing = [t for t in wanted if self._pubs[t].get_subscription_count() == 0]
+            if not missing or time.monotonic() >= deadline or self._stop.is_set():
+                return missing
+            time.sleep(0.05)
+
+    def _publish_clock(self, bag_ns: int) -> None:
+        if self._clock_pub is not None:
+            self._clock_pub.publish(Clock(clock=stamp_to_time(bag_ns)))
+
+    def play(self, on_publish: Callable[[BagMessage, int], None] | None = None) -> PlayStats:
+        stats = PlayStats(published={t: 0 for t in self.topics})
+        wall0 = bag0 = None
+        last_clock = 0.0
+        for msg in self.reader.messages(self.topics):
+            if wall0 is None:
+                wall0, bag0 = time.monotonic(), msg.stamp_ns
+            due = wall0 + (msg.stamp_ns - bag0) / 1e9 / self.rate
+            while (now := time.monotonic()) < due and not self._stop.is_set():
+                if self._clock_period is not None and now - last_clock >= self._clock_period:
+                    self._publish_clock(bag0 + int((now - wall0) * self.rate * 1e9))
+                    last_clock = now
+                time.sleep(min(due - now, self._clock_period or 0.05))
+            if self._stop.is_set():
+                break
+            stats.max_lag_ms = max(stats.max_lag_ms, (time.monotonic() - due) * 1e3)
+            self._publish_clock(msg.stamp_ns)
+            self._pubs[msg.topic].publish(msg.raw)
+            stats.published[msg.topic] += 1
+            if on_publish is not None:
+                on_publish(msg, time.time_ns())
+        stats.seconds = 0.0 if wall0 is None else time.monotonic() - wall0
+        return stats
+
+
+def parse_remap(items: Sequence[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        if ":=" not in item:
+            raise argparse.ArgumentTypeError(f"remap {item!r}: expected FROM:=TO")
+        src, dst = item.split(":=", 1)
+        out[src] = dst
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mambatrack-play", description=__doc__.split("\n\n")[0])
+    p.add_argument("bag", type=Path, help="rosbag2 folder, or a .mcap / .db3 file")
+    p.add_argument("-r", "--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("--topics", nargs="+", help="play only these topics (default: all)")
+    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish FROM under the name TO")
+    p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    p.add_argument("--clock-hz", type=float, default=40.0, help="/clock rate between messages (default 40)")
+    p.add_argument("--best-effort", action="store_true", help="offer the image topics best effort")
+    p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="SECONDS",
+                   help="first wait up to this long until every played topic has a subscriber")
+    p.add_argument("--linger", type=float, default=0.5, metavar="SECONDS",
+                   help="keep the publishers up this long after the last message (reliable delivery)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    full = list(sys.argv if argv is None else ["mambatrack-play", *argv])
+    args = build_parser().parse_args(remove_ros_args(full)[1:])
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        remap = parse_remap(args.remap)
+        reader = BagReader(args.bag)
+    except (BagError, argparse.ArgumentTypeError) as err:
+        print(f"mambatrack-play: error: {err}", file=sys.stderr)
+        return 1
+    rclpy.init(args=full)
+    node = Node("mambatrack_play")
+    try:
+        player = BagPlayer(node, reader, rate=args.rate, topics=args.topics, remap=remap,
+                           clock=not args.no_clock, clock_hz=args.clock_hz, best_effort_images=args.best_effort)
+        if args.wait_subscribers > 0:
+            missing = player.wait_for_subscribers(args.wait_subscribers)
+            if missing:
+                log.warning("no subscriber after %.1f s on %s; playing anyway", args.wait_subscribers, missing)
+        print(f"playing {args.bag} at rate {args.rate:g}: {reader.describe()}", flush=True)
+        stats = player.play()
+        time.sleep(max(args.linger, 0.0))
+    except (BagError, ValueError) as err:
+        print(f"mambatrack-play: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("mambatrack-play: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        reader.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    counts = ", ".join(f"{t} {n}" for t, n in stats.published.items())
+    print(f"played {sum(stats.published.values())} messages in {stats.seconds:.1f} s ({counts}); "
+          f"largest lag behind schedule {stats.max_lag_ms:.0f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

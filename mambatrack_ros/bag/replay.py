@@ -1,0 +1,324 @@
+"""``mambatrack-replay BAG``: run the tracker over a bag synchronously and write an output bag.
+
+Every image is processed, in record order, by the same `TrackingPipeline` the live node runs, so the
+outputs are the node's outputs without its timing: no frame is dropped, and the same bag on the same
+machine gives the same boxes (``ros2 bag play`` cannot promise that, rosbag2#1254). The output bag has the
+input topics and /detections (plus /enhanced_image, /debug_image when asked), each output at its image's
+record time. With ground truth in the bag, the OPE scores (AUC, P, P_norm) are printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.progress import Progress
+from mambatrack_ros.evaluation.metrics import OPEScores, ope_scores
+from mambatrack_ros.node.pipeline import InputError, TrackingPipeline
+from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
+from msg_adapters import ImageFormatError, MessageFieldError, roi_to_box, stamp_ns, string_text
+from msg_adapters.detections import detection_to_track, detections_to_tracks
+
+log = logging.getLogger(__name__)
+
+Box = tuple[float, float, float, float]
+
+
+@dataclass
+class ReplaySummary:
+    """What a replay did: counts, per-frame processing times (ms) and, with ground truth, the scores."""
+
+    bag: str
+    output: str | None
+    image_topic: str
+    prompt: str
+    frames: int = 0
+    tracked: int = 0
+    lost: int = 0
+    enhanced: int = 0
+    rejected: int = 0
+    seconds: float = 0.0
+    frame_ms: list[float] = field(default_factory=list, repr=False)
+    boxes: dict[int, Box | None] = field(default_factory=dict, repr=False)
+    """Header stamp of each image -> reported box (None while lost or not started)."""
+    groundtruth: dict[int, Box] = field(default_factory=dict, repr=False)
+    scores: OPEScores | None = None
+
+    @property
+    def rate_hz(self) -> float:
+        return self.frames / self.seconds if self.seconds > 0 else 0.0
+
+    def latency(self) -> dict[str, float]:
+        if not self.frame_ms:
+            return {}
+        ms = np.asarray(self.frame_ms)
+        return {"mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)),
+                "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
+
+    def to_dict(self) -> dict:
+        out = {k: v for k, v in asdict(self).items() if k not in ("frame_ms", "boxes", "groundtruth", "scores")}
+        out["rate_hz"] = self.rate_hz
+        out["frame_time"] = self.latency()
+        out["scores"] = None if self.scores is None else self.scores.to_dict(curves=False)
+        return out
+
+    def text(self) -> str:
+        lines = [f"replayed {self.frames} frames of {self.image_topic} from {self.bag} in {self.seconds:.1f} s "
+                 f"({self.rate_hz:.1f} frames/s)",
+                 f"  tracked {self.tracked}, lost {self.lost}, enhancer on {self.enhanced}, "
+                 f"rejected {self.rejected}; prompt {self.prompt!r}"]
+        lat = self.latency()
+        if lat:
+            lines.append(f"  per-frame time: mean {lat['mean_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, "
+                         f"max {lat['max_ms']:.1f} ms")
+        if self.scores is not None:
+            s = self.scores
+            lines.append(f"  vs ground truth ({s.num_frames} frames): AUC {s.auc:.3f}, P {s.precision:.3f}, "
+                         f"P_norm {s.norm_precision:.3f} (P_norm@0.2 {s.norm_precision_at_020:.3f})")
+        if self.output:
+            lines.append(f"  output bag: {self.output}")
+        return "\n".join(lines)
+
+
+def choose_image_topic(reader: BagReader, requested: str | None = None) -> str:
+    """The requested image topic, else the bag's only image topic, else the standard one; BagError
+    listing the bag's topics when there is none or the choice is ambiguous."""
+    if requested:
+        reader.require(requested, T.IMAGE_TYPES)
+        return requested
+    found = sorted(t for t, ty in reader.topics.items() if ty in T.IMAGE_TYPES)
+    if len(found) == 1:
+        return found[0]
+    for standard in (T.IMAGE, T.COMPRESSED):
+        if standard in found:
+            return standard
+    if not found:
+        raise BagError(f"bag {reader.path} has no image topic (sensor_msgs/msg/Image or CompressedImage); "
+                       f"it has: {reader.describe()}")
+    raise BagError(f"bag {reader.path} has several image topics {found}; choose one with --image-topic")
+
+
+def _optional_topic(reader: BagReader, requested: str | None, default: str, msgtype: str) -> str | None:
+    """An explicitly requested topic must exist; the default is used only when present."""
+    if requested:
+        reader.require(requested, (msgtype,))
+        return requested
+    return default if reader.topics.get(default) == msgtype else None
+
+
+def score(boxes: dict[int, Box | None], groundtruth: dict[int, Box]) -> OPEScores | None:
+    """OPE scores over the frames that have ground truth; a frame without a box counts as a miss."""
+    stamps = [s for s in boxes if s in groundtruth]
+    if not stamps:
+        return None
+    nan = (np.nan,) * 4
+    pred = np.array([boxes[s] if boxes[s] is not None else nan for s in stamps], np.float64)
+    gt = np.array([groundtruth[s] for s in stamps], np.float64)
+    return ope_scores(pred, gt)
+
+
+def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerConfig, *,
+           image_topic: str | None = None, prompt_topic: str | None = None, prompt: str | None = None,
+           roi_topic: str | None = None, roi: Box | None = None, groundtruth_topic: str | None = None,
+           want_enhanced: bool = False, want_debug: bool = False, storage: str = "mcap",
+           max_frames: int | None = None, progress: bool = True,
+           on_frame: Callable[[int, object], None] | None = None) -> ReplaySummary:
+    """Replay ``bag`` through a fresh pipeline; write ``output`` unless it is None.
+
+    ``prompt`` / ``roi`` replace the bag's prompt / ROI topics. Without any initial box, the first
+    ground-truth box starts the track. ``on_frame(stamp_ns, PipelineOutput)`` sees every frame.
+    """
+    with BagReader(bag) as reader:
+        img_topic = choose_image_topic(reader, image_topic)
+        p_topic = None if prompt is not None else _optional_topic(reader, prompt_topic, T.PROMPT, T.STRING_TYPE)
+        r_topic = None if roi is not None else _optional_topic(reader, roi_topic, T.ROI, T.ROI_TYPE)
+        g_topic = _optional_topic(reader, groundtruth_topic, T.GROUNDTRUTH, T.DETECTION_TYPE)
+        if roi is None and r_topic is None and g_topic is None:
+            raise BagError(f"bag {reader.path} has no initial box: no {T.ROI} (RegionOfInterest) and no "
+                           f"{T.GROUNDTRUTH} topic; give one with --roi x,y,w,h")
+        pipeline = TrackingPipeline(tracker_config, initial_box=roi, prompt=prompt or "")
+        summary = ReplaySummary(str(reader.path), None if output is None else str(output), img_topic,
+                                prompt or "")
+        writer = None if output is None else BagWriter(output, storage)
+        summary.groundtruth = read_groundtruth(reader, g_topic) if g_topic else {}
+        wanted = [t for t in (img_topic, p_topic, r_topic) if t]
+        total = reader.counts[img_topic] if max_frames is None else min(max_frames, reader.counts[img_topic])
+        bar = Progress(total, enabled=progress)
+        started = roi is not None or r_topic is not None
+        t_start = time.perf_counter()
+        try:
+            if writer is not None:
+                for topic in reader.topics:
+                    if topic in (T.DETECTIONS, T.ENHANCED, T.DEBUG):
+                        log.warning("input topic %s is not copied: the output writes its own %s", topic, topic)
+                        continue
+                    writer.add_topic(topic, reader.topics[topic], like=reader.connection(topic))
+            copied = list(reader.topics) if writer is not None else wanted
+            for msg in reader.messages(copied):
+                if writer is not None and msg.topic in writer.topics:
+                    writer.write_raw(msg.topic, msg.stamp_ns, msg.raw)
+                if msg.topic == p_topic:
+                    _apply_prompt(pipeline, string_text(reader.decode(msg)), summary)
+                elif msg.topic == r_topic:
+                    _apply_roi(pipeline, reader.decode(msg))
+                elif msg.topic == img_topic:
+                    if max_frames is not None and summary.frames >= max_frames:
+                        break
+                    image = reader.decode(msg)
+                    if not started:  # no ROI given: start from the first frame that has ground truth
+                        started = _start_from_groundtruth(pipeline, summary.groundtruth, image)
+                    _process(pipeline, image, msg.stamp_ns, writer, summary, want_enhanced, want_debug, on_frame)
+                    bar.update()
+        finally:
+            bar.close()
+            if writer is not None:
+                writer.close()
+        summary.seconds = time.perf_counter() - t_start
+    summary.scores = score(summary.boxes, summary.groundtruth)
+    return summary
+
+
+def _apply_prompt(pipeline: TrackingPipeline, text: str, summary: ReplaySummary) -> None:
+    try:
+        if pipeline.on_prompt(text):
+            summary.prompt = pipeline.prompt
+    except InputError as err:
+        log.warning("prompt topic: %s", err)
+
+
+def _apply_roi(pipeline: TrackingPipeline, msg: object) -> None:
+    try:
+        pipeline.on_roi(roi_to_box(msg))
+    except (MessageFieldError, InputError) as err:
+        log.warning("ROI topic: %s; the track goes on unchanged", err)
+
+
+def read_groundtruth(reader: BagReader, topic: str) -> dict[int, Box]:
+    """Header stamp -> ground-truth box, read up front (small messages) so any frame can look its box up."""
+    out: dict[int, Box] = {}
+    for msg in reader.messages([topic]):
+        det = reader.decode(msg)
+        out[stamp_ns(det.header)] = detection_to_track(det).box
+    return out
+
+
+def _start_from_groundtruth(pipeline: TrackingPipeline, groundtruth: dict[int, Box], image: object) -> bool:
+    box = groundtruth.get(stamp_ns(image.header))
+    if box is None:
+        return False
+    log.info("no ROI in the bag: starting from the ground truth %s", tuple(round(v, 1) for v in box))
+    pipeline.on_roi(box)
+    return True
+
+
+def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: BagWriter | None,
+             summary: ReplaySummary, want_enhanced: bool, want_debug: bool,
+             on_frame: Callable[[int, object], None] | None) -> None:
+    stamp = stamp_ns(image.header)
+    try:
+        out = pipeline.process(image, want_enhanced=want_enhanced, want_debug=want_debug)
+    except ImageFormatError as err:
+        summary.rejected += 1
+        log.warning("image at %d ns ignored: %s", stamp, err)
+        return
+    summary.frames += 1
+    summary.frame_ms.append(sum(out.timings_ms.values()))
+    tracks = detections_to_tracks(out.detections)
+    summary.boxes[stamp] = tracks[0].box if tracks else None
+    result = out.result
+    if result is not None:
+        summary.tracked += result.state is TrackState.TRACKING
+        summary.lost += result.state is TrackState.LOST
+        summary.enhanced += bool(result.enhanced)
+    if writer is not None:
+        writer.write(T.DETECTIONS, record_ns, out.detections)
+        if out.enhanced is not None:
+            writer.write(T.ENHANCED, record_ns, out.enhanced)
+        if out.debug is not None:
+            writer.write(T.DEBUG, record_ns, out.debug)
+    if on_frame is not None:
+        on_frame(stamp, out)
+
+
+def parse_box(text: str) -> Box:
+    """``x,y,w,h`` (commas or spaces) to a box; argparse reports the ValueError text."""
+    parts = text.replace(",", " ").split()
+    if len(parts) != 4:
+        raise argparse.ArgumentTypeError(f"expected x,y,w,h, got {text!r}")
+    try:
+        return tuple(float(p) for p in parts)  # type: ignore[return-value]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected four numbers x,y,w,h, got {text!r}") from None
+
+
+def default_output(bag: Path) -> Path:
+    stem = bag.stem if bag.is_file() else bag.name
+    return bag.parent / f"{stem}_replay"
+
+
+def add_tracker_args(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("tracker")
+    g.add_argument("--checkpoint", default="tiny", help="preset name or checkpoint file (default: tiny)")
+    g.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    g.add_argument("--enhance-mode", default="auto", choices=("auto", "always", "never"))
+    g.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold)
+    g.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames)
+
+
+def tracker_config_from(args: argparse.Namespace) -> TrackerConfig:
+    return TrackerConfig(checkpoint=args.checkpoint, device=args.device, enhance_mode=args.enhance_mode,
+                         score_threshold=args.score_threshold, lost_frames=args.lost_frames)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mambatrack-replay", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("bag", type=Path, help="rosbag2 folder, or a .mcap / .db3 file")
+    p.add_argument("-o", "--output", type=Path, help="output bag (default: <bag>_replay next to the input)")
+    p.add_argument("--no-output", action="store_true", help="write no bag, only the summary")
+    p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output bag storage")
+    p.add_argument("--image-topic", help="Image or CompressedImage topic (default: found in the bag)")
+    p.add_argument("--prompt-topic", help=f"std_msgs/String prompt topic (default: {T.PROMPT} if present)")
+    p.add_argument("--prompt", help="prompt text; replaces the bag's prompt topic ('' = no language)")
+    p.add_argument("--roi-topic", help=f"RegionOfInterest topic (default: {T.ROI} if present)")
+    p.add_argument("--roi", type=parse_box, help="initial box x,y,w,h on the first frame; replaces the ROI topic")
+    p.add_argument("--groundtruth-topic", help=f"Detection2D ground truth (default: {T.GROUNDTRUTH} if present)")
+    p.add_argument("--enhanced", action="store_true", help=f"also write the enhanced search crops ({T.ENHANCED})")
+    p.add_argument("--debug-image", action="store_true", help=f"also write the annotated frames ({T.DEBUG})")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--summary-json", type=Path, help="also write the summary as JSON here")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    add_tracker_args(p)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    output = None if args.no_output else (args.output or default_output(args.bag))
+    try:
+        summary = replay(args.bag, output, tracker_config_from(args), image_topic=args.image_topic,
+                         prompt_topic=args.prompt_topic, prompt=args.prompt, roi_topic=args.roi_topic,
+                         roi=args.roi, groundtruth_topic=args.groundtruth_topic, want_enhanced=args.enhanced,
+                         want_debug=args.debug_image, storage=args.storage, max_frames=args.max_frames,
+                         progress=not args.quiet)
+    except (BagError, ValueError, OSError) as err:
+        print(f"mambatrack-replay: error: {err}", file=sys.stderr)
+        return 1
+    print(summary.text())
+    if args.summary_json:
+        args.summary_json.write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
