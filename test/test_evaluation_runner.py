@@ -42,7 +42,7 @@ def test_tracker_specs_parse_and_name() -> None:
     ours = parse_tracker_spec("mambatrack:tiny,enhance=never,device=cpu")
     assert (ours.kind, ours.target, ours.enhance, ours.device) == ("mambatrack", "tiny", "never", "cpu")
     assert ours.name == "MambaTrack-tiny-enh_never"
-    assert parse_tracker_spec("ours:/x/y/paper_v2.pt").name == "MambaTrack-paper_v2"
+    assert parse_tracker_spec("ours:/x/y/paper_v2.pt,language=off").name == "MambaTrack-paper_v2-nolang"
     assert parse_tracker_spec("mil").name == "MIL"
     ext = parse_tracker_spec("results:/data/SiamAPN,name=SiamAPN++")
     assert ext.name == "SiamAPN++" and not ext.runs

@@ -2,8 +2,9 @@
 
 Specs (``parse_tracker_spec``):
 
-* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,device=auto|cpu|cuda][,name=LABEL]`` — ours;
-  CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path.
+* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,language=on|off][,device=auto|cpu|cuda][,name=LABEL]``
+  — ours; CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path;
+  ``language=off`` ignores the sequences' prompts (the no-language ablation).
 * ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
 * ``mil`` — ``cv2.TrackerMIL``; ``csrt``, ``kcf`` — need ``opencv-contrib-python``.
@@ -46,6 +47,7 @@ class TrackerSpec:
     enhance: str = "auto"
     device: str = "auto"
     label: str = ""
+    language: bool = True
 
     @property
     def name(self) -> str:
@@ -54,7 +56,8 @@ class TrackerSpec:
             return self.label
         if self.kind == "mambatrack":
             ckpt = Path(self.target or "tiny").stem
-            return f"MambaTrack-{ckpt}" + ("" if self.enhance == "auto" else f"-enh_{self.enhance}")
+            return (f"MambaTrack-{ckpt}" + ("" if self.enhance == "auto" else f"-enh_{self.enhance}")
+                    + ("" if self.language else "-nolang"))
         if self.kind == "results":
             return Path(self.target).name
         return {"nano": "NanoTrack", "mil": "MIL", "csrt": "CSRT", "kcf": "KCF"}[self.kind]
@@ -75,19 +78,23 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
     if kind not in ("mambatrack", "results", *_OPENCV_KINDS):
         raise ValueError(f"tracker spec {text!r}: unknown tracker {kind!r}; expected mambatrack[:CKPT], "
                          "nano[:DIR], mil, csrt, kcf or results:DIR")
-    values = {"enhance": "auto", "device": "auto", "name": ""}
+    values = {"enhance": "auto", "device": "auto", "name": "", "language": "on"}
     for opt in options:
         key, sep, value = opt.partition("=")
         if not sep or key not in values:
-            raise ValueError(f"tracker spec {text!r}: bad option {opt!r}; expected enhance=, device= or name=")
+            raise ValueError(f"tracker spec {text!r}: bad option {opt!r}; expected enhance=, language=, "
+                             "device= or name=")
         values[key] = value
     if values["enhance"] not in _ENHANCE:
         raise ValueError(f"tracker spec {text!r}: enhance must be one of {_ENHANCE}, got {values['enhance']!r}")
+    if values["language"] not in ("on", "off"):
+        raise ValueError(f"tracker spec {text!r}: language must be on or off, got {values['language']!r}")
     if kind == "results" and not target:
         raise ValueError(f"tracker spec {text!r}: results needs a folder, e.g. results:runs/SiamAPN")
     if kind == "nano" and not target:
         target = os.environ.get("NANOTRACK_DIR", "")
-    return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"])
+    return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"],
+                       values["language"] == "on")
 
 
 def nanotrack_files(folder: str | Path) -> tuple[Path, Path]:
@@ -170,10 +177,11 @@ class MambaTrackRunner:
 
         self._tracker = Tracker(TrackerConfig(checkpoint=spec.target or "tiny", device=spec.device,
                                               enhance_mode=spec.enhance))
+        self._language = spec.language
 
     def initialize(self, frame: np.ndarray, box: Box, prompt: str = "") -> None:
         self._tracker.reset()
-        self._tracker.initialize(frame, box, prompt=prompt)
+        self._tracker.initialize(frame, box, prompt=prompt if self._language else "")
 
     def update(self, frame: np.ndarray) -> Box:
         return tuple(float(v) for v in self._tracker.update(frame).box)  # type: ignore[return-value]
