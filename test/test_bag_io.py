@@ -1,0 +1,119 @@
+"""Bag I/O: both storages round-trip rclpy messages, and broken bags fail with errors that say why."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.convert import main as convert_main
+from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.replay import choose_image_topic
+from mambatrack_ros.bag.tracking_bag import DEFAULT_START_NS, write_tracking_bag
+from msg_adapters import frame_of, make_header, make_string, roi_to_box, stamp_ns, string_text
+from msg_adapters.detections import detection_to_track, make_detections
+
+FRAMES = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(3)]
+GT = np.array([[4, 5, 10, 8], [5, 5, 10, 8], [np.nan, np.nan, np.nan, np.nan]])
+
+
+def _bag(path: Path, storage: str = "mcap", **kwargs) -> Path:
+    write_tracking_bag(path, FRAMES, 10.0, prompt="a grey car", groundtruth=GT, storage=storage, **kwargs)
+    return path
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_tracking_bag_round_trip(tmp_path, storage):
+    bag = _bag(tmp_path / "b", storage)
+    with BagReader(bag) as r:
+        assert r.topics == {T.IMAGE: T.IMAGE_TYPE, T.PROMPT: T.STRING_TYPE, T.ROI: T.ROI_TYPE,
+                            T.GROUNDTRUTH: T.DETECTION_TYPE}
+        assert r.counts[T.IMAGE] == 3 and r.counts[T.GROUNDTRUTH] == 2  # the NaN row (absent target) is left out
+        msgs = list(r.messages())
+        order = [m.topic for m in msgs]
+        assert order[:3] == [T.PROMPT, T.ROI, T.IMAGE], "prompt and ROI come before the first frame"
+        images = [r.decode(m) for m in msgs if m.topic == T.IMAGE]
+        assert [stamp_ns(i.header) for i in images] == [DEFAULT_START_NS, DEFAULT_START_NS + 100_000_000,
+                                                         DEFAULT_START_NS + 200_000_000]
+        assert all(np.array_equal(frame_of(i), f) for i, f in zip(images, FRAMES))
+        gts = [r.decode(m) for m in msgs if m.topic == T.GROUNDTRUTH]
+        assert detection_to_track(gts[1]).box == (5.0, 5.0, 10.0, 8.0) and gts[1].id == T.GROUNDTRUTH_ID
+        assert stamp_ns(gts[1].header) == stamp_ns(images[1].header)
+        assert roi_to_box(r.decode(msgs[1])) == (4.0, 5.0, 10.0, 8.0)
+        assert string_text(r.decode(msgs[0])) == "a grey car"
+
+
+def test_vision_msgs_definition_and_hash_match_upstream(tmp_path):
+    with BagWriter(tmp_path / "d") as w:
+        w.write(T.DETECTIONS, 1, make_detections(make_header(1, "camera"), (1, 2, 3, 4), 0.5, "car", "1"))
+    meta = yaml.safe_load((tmp_path / "d" / "metadata.yaml").read_text())
+    topic = meta["rosbag2_bagfile_information"]["topics_with_message_count"][0]["topic_metadata"]
+    # The hash of vision_msgs 4.1.x Detection2DArray, as a real ROS install records it.
+    assert topic["type_description_hash"] == \
+        "RIHS01_214274120007f4a683866481336b70310268cfa107aebe9d594a6acf75bda968"
+
+
+def test_compressed_images(tmp_path):
+    bag = _bag(tmp_path / "c", compressed=True)
+    with BagReader(bag) as r:
+        assert choose_image_topic(r) == T.COMPRESSED
+        first = next(r.decode(m) for m in r.messages([T.COMPRESSED]))
+        assert np.abs(frame_of(first).astype(int) - FRAMES[0]).max() <= 3  # JPEG
+
+
+def test_missing_image_topic_lists_what_the_bag_has(tmp_path):
+    with BagWriter(tmp_path / "p") as w:
+        w.write(T.PROMPT, 1, make_string("x"))
+    with BagReader(tmp_path / "p") as r, pytest.raises(BagError, match=r"no image topic.*/prompt \(std_msgs/msg/String, 1"):
+        choose_image_topic(r)
+    with BagReader(tmp_path / "p") as r, pytest.raises(BagError, match=r"no topic /cam.*it has: /prompt"):
+        choose_image_topic(r, "/cam")
+
+
+def test_corrupt_and_truncated_bags(tmp_path):
+    bag = _bag(tmp_path / "m", "mcap")
+    data = next(bag.glob("*.mcap"))
+    data.write_bytes(data.read_bytes()[: len(data.read_bytes()) // 2])
+    with pytest.raises(BagError, match=str(bag)):
+        with BagReader(bag) as r:
+            list(r.messages())
+
+    bag = _bag(tmp_path / "s", "sqlite3")
+    db = next(bag.glob("*.db3"))
+    db.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(BagError, match="cannot open|unreadable"):
+        with BagReader(bag) as r:
+            list(r.messages())
+
+    (tmp_path / "e").mkdir()
+    with pytest.raises(BagError, match="cannot open"):
+        BagReader(tmp_path / "e")
+    with pytest.raises(BagError, match="no such file"):
+        BagReader(tmp_path / "missing")
+
+
+def test_writer_refuses_to_overwrite(tmp_path):
+    _bag(tmp_path / "x")
+    with pytest.raises(BagError, match="already exists"):
+        BagWriter(tmp_path / "x")
+
+
+def test_convert_synthetic_and_video(tmp_path, capsys):
+    assert convert_main(["synth", "--seed", "2", "--frames", "3", "--width", "96", "--height", "64",
+                         "-o", str(tmp_path / "s"), "--storage", "sqlite3"]) == 0
+    with BagReader(tmp_path / "s") as r:
+        assert r.counts[T.IMAGE] == 3 and r.counts[T.GROUNDTRUTH] == 3 and r.counts[T.PROMPT] == 1
+
+    import cv2
+    video = tmp_path / "v.avi"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 12, (64, 48))
+    for i in range(4):
+        out.write(np.full((48, 64, 3), 30 * i, np.uint8))
+    out.release()
+    assert convert_main([str(video), "--roi", "5,6,20,10", "--compressed", "-o", str(tmp_path / "v")]) == 0
+    with BagReader(tmp_path / "v") as r:
+        assert r.counts[T.COMPRESSED] == 4 and T.GROUNDTRUTH not in r.topics
+        assert r.end_ns - r.start_ns >= round(3 / 12 * 1e9)  # frames at the video's 12 fps
+
+    assert convert_main([str(video), "-o", str(tmp_path / "w")]) == 1
+    assert "--roi" in capsys.readouterr().err

@@ -1,0 +1,103 @@
+"""Synchronous replay through the node's pipeline (random-weight tiny model: boxes are not judged, only the
+plumbing, the determinism and the scoring)."""
+import json
+
+import numpy as np
+import pytest
+
+from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.convert import convert_folder
+from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.replay import main as replay_main
+from mambatrack_ros.bag.replay import replay
+from mambatrack_ros.bag.tracking_bag import write_tracking_bag
+from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
+from mambatrack_ros.tracking.tracker import TrackerConfig
+from msg_adapters import make_string, stamp_ns
+from msg_adapters.detections import detections_to_tracks
+from ros_helpers import random_checkpoint
+
+FLIGHT = generate_sequence(NightFlightConfig(width=192, height=112, num_frames=4, occlusion=False), seed=4)
+
+
+@pytest.fixture(scope="module")
+def config(tmp_path_factory) -> TrackerConfig:
+    ckpt = random_checkpoint(tmp_path_factory.mktemp("ckpt"))
+    return TrackerConfig(checkpoint=ckpt, device="cpu", enhance_mode="never")
+
+
+@pytest.fixture(scope="module")
+def flight_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "flight"
+    write_tracking_bag(path, FLIGHT.frames, FLIGHT.fps, prompt=FLIGHT.prompt, groundtruth=FLIGHT.boxes)
+    return path
+
+
+def _detections(bag) -> list:
+    with BagReader(bag) as r:
+        return [r.decode(m) for m in r.messages([T.DETECTIONS])]
+
+
+def test_replay_is_deterministic_and_writes_inputs_and_outputs(config, flight_bag, tmp_path):
+    a = replay(flight_bag, tmp_path / "a", config, want_enhanced=True, progress=False)
+    b = replay(flight_bag, tmp_path / "b", config, progress=False)
+    assert a.frames == b.frames == 4 and a.prompt == FLIGHT.prompt
+    assert a.boxes == b.boxes, "same bag, same machine: same boxes"
+    assert all(box is not None for box in a.boxes.values())
+    assert a.scores is not None and a.scores.num_frames == 4 and 0 <= a.scores.auc <= 1
+    with BagReader(tmp_path / "a") as r:
+        assert {T.IMAGE, T.PROMPT, T.ROI, T.GROUNDTRUTH, T.DETECTIONS, T.ENHANCED} <= set(r.topics)
+        assert r.counts[T.DETECTIONS] == 4 and r.counts[T.ENHANCED] >= 3
+        images = {m.stamp_ns: stamp_ns(r.decode(m).header) for m in r.messages([T.IMAGE])}
+        outputs = {m.stamp_ns: r.decode(m) for m in r.messages([T.DETECTIONS])}
+    assert images.keys() == outputs.keys(), "each output is recorded at its image's record time"
+    assert all(stamp_ns(d.header) == images[t] for t, d in outputs.items()), "headers copied from the images"
+    assert [detections_to_tracks(d)[0].box for d in _detections(tmp_path / "b")] == list(b.boxes.values())
+
+
+def test_sqlite3_compressed_without_prompt_topic(config, tmp_path):
+    src = tmp_path / "in"
+    write_tracking_bag(src, FLIGHT.frames[:3], FLIGHT.fps, groundtruth=FLIGHT.boxes[:3], storage="sqlite3",
+                       compressed=True)
+    summary = replay(src, tmp_path / "out", config, storage="sqlite3", progress=False)
+    assert summary.image_topic == T.COMPRESSED and summary.prompt == "" and summary.frames == 3
+    with BagReader(tmp_path / "out") as r:
+        assert r.counts[T.DETECTIONS] == 3 and T.PROMPT not in r.topics
+        assert next(r.path.glob("*.db3"))
+
+
+def test_cli_prompt_and_roi_override_and_summary_json(config, flight_bag, tmp_path, capsys):
+    rc = replay_main([str(flight_bag), "-o", str(tmp_path / "o"), "--prompt", "", "--roi", "60,40,20,20",
+                      "--max-frames", "2", "--checkpoint", config.checkpoint, "--device", "cpu",
+                      "--enhance-mode", "never", "-q", "--summary-json", str(tmp_path / "s.json")])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "replayed 2 frames" in out and "AUC" in out
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["frames"] == 2 and summary["prompt"] == "" and summary["scores"]["num_frames"] == 2
+    first = detections_to_tracks(_detections(tmp_path / "o")[0])[0]
+    assert first.box == (60.0, 40.0, 20.0, 20.0), "the first frame reports the given ROI"
+
+
+def test_bag_errors_before_any_model_is_loaded(tmp_path):
+    bad = TrackerConfig(checkpoint=str(tmp_path / "no_such.pt"))  # never loaded: the bag is refused first
+    with BagWriter(tmp_path / "p") as w:
+        w.write(T.PROMPT, 1, make_string("x"))
+    with pytest.raises(BagError, match="no image topic.*it has: /prompt"):
+        replay(tmp_path / "p", None, bad, progress=False)
+    write_tracking_bag(tmp_path / "noroi", FLIGHT.frames[:1], 10.0)
+    with pytest.raises(BagError, match="no initial box.*--roi"):
+        replay(tmp_path / "noroi", None, bad, progress=False)
+    assert replay_main([str(tmp_path / "missing")]) == 1
+
+
+def test_real_sequence_converts_replays_and_scores(config, shared_data, tmp_path):
+    folder = shared_data / "tracking" / "otb_Crossing"
+    if not folder.is_dir():
+        pytest.skip(f"{folder} not present")
+    assert convert_folder(folder, tmp_path / "crossing", max_frames=4, prompt="the pedestrian") == 4
+    summary = replay(tmp_path / "crossing", None, config, progress=False)
+    gt = np.loadtxt(folder / "groundtruth_rect.txt", delimiter=",")[:4]
+    assert summary.frames == 4 and summary.scores is not None and summary.scores.num_frames == 4
+    assert np.allclose(list(summary.groundtruth.values()), gt)
+    assert summary.boxes[min(summary.boxes)] == tuple(float(v) for v in gt[0])
