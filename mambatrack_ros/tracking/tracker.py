@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mambatrack_ros.tracking.crops import Box, clip_box, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.crops import Box, box_to_crop, clip_box, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
@@ -178,6 +178,7 @@ class Tracker:
         self._templates: dict[bool, torch.Tensor] = {}  # keyed by "enhanced"
         self._box: Box | None = None
         self._confident_box: Box | None = None
+        self._warned_non_finite = False
 
     # --- public API -------------------------------------------------------------------------------------
 
@@ -216,11 +217,10 @@ class Tracker:
             crop, _, pad_mask = sample_target(frame, box, cfg.template_factor, self._model.config.template_size)
             brightness = crop_brightness(crop, pad_mask)
             enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
-            self._template_crop = crop
-            self._templates = {False: self._to_tensor(crop)}
-            if cfg.enhance_mode is not EnhanceMode.NEVER:
-                self._template(True)  # enhanced once here, not on the first dark frame
+            templates = self._template_tensors(crop, cfg.enhance_mode)
+            self._template_crop, self._templates = crop, templates
             self._box = self._confident_box = box
+            self._warned_non_finite = False
             self._monitor.start()
             total = (time.perf_counter() - start) * 1e3
             return TrackResult(box=clip_box(box, frame.shape[0], frame.shape[1], cfg.min_box_size), score=1.0,
@@ -261,6 +261,9 @@ class Tracker:
             window = None if lost else self._window(score_map.shape[-1])
             (cx, cy, w, h), score = decode_response(score_map, out["size_map"], out["offset_map"], window)
             crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
+            if not all(math.isfinite(v) for v in (score, *crop_box)):
+                self._warn_non_finite(score, crop_box)
+                score, crop_box = 0.0, box_to_crop(source, source, resize_factor, size)
             predicted = clip_box(map_box_back(crop_box, source, resize_factor, size), height, width,
                                  cfg.min_box_size)
             state = self._monitor.observe(score)
@@ -309,9 +312,7 @@ class Tracker:
                 self._windows = {}
                 self._text_feat = self._encode(self._prompt)
                 if self._template_crop is not None:
-                    self._templates = {False: self._to_tensor(self._template_crop)}
-                    if config.enhance_mode is not EnhanceMode.NEVER:
-                        self._template(True)
+                    self._templates = self._template_tensors(self._template_crop, config.enhance_mode)
 
     # --- internals ----------------------------------------------------------------------------------------
 
@@ -342,6 +343,14 @@ class Tracker:
             return None
         return self._model.encode_prompt(prompt, self._device)
 
+    def _template_tensors(self, crop: np.ndarray, mode: EnhanceMode) -> dict[bool, torch.Tensor]:
+        """Plain template, and unless the enhancer is off the enhanced one too: computed once, at the start,
+        so the first dark frame costs no more than the others."""
+        plain = self._to_tensor(crop)
+        if mode is EnhanceMode.NEVER:
+            return {False: plain}
+        return {False: plain, True: self._model.enhance(plain)}
+
     def _template(self, enhanced: bool) -> torch.Tensor:
         """The template in the same domain as the search crop: enhanced search, enhanced template."""
         if enhanced not in self._templates:
@@ -352,6 +361,13 @@ class Tracker:
         """RGB uint8 HWC -> ``[1, 3, H, W]`` float in [0, 1] on the device (uint8 crosses the bus, not float)."""
         tensor = torch.from_numpy(np.ascontiguousarray(crop)).to(self._device, non_blocking=True)
         return tensor.permute(2, 0, 1).unsqueeze(0).float().div_(255.0)
+
+    def _warn_non_finite(self, score: float, crop_box: Box) -> None:
+        """A broken checkpoint must not turn into NaN boxes downstream: the frame counts as a miss."""
+        if not self._warned_non_finite:
+            log.warning("network returned a non-finite result (score=%s, box=%s); counting such frames as "
+                        "misses at the previous position (warned once per track)", score, crop_box)
+            self._warned_non_finite = True
 
     def _window(self, size: int) -> torch.Tensor:
         if size not in self._windows:

@@ -1,0 +1,216 @@
+"""The Tracker end to end with the real tiny network (random weights from a checkpoint in tmp_path).
+
+Random weights say nothing about accuracy, so these tests check what the runtime decides and computes:
+states, the search region it crops, when the enhancer runs, how often the prompt is encoded, validation and
+determinism. Scores with a known outcome come from the thresholds (a score is always >= 0 and < 1).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mambatrack_ros.model.checkpoint import load_checkpoint, save_checkpoint
+from mambatrack_ros.model.mambatrack import build_model
+from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.tracking.crops import sample_target
+from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
+
+BOX = (140.0, 90.0, 36.0, 28.0)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "tiny_random.pt"
+    save_checkpoint(path, build_model(get_preset("tiny")))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def model(checkpoint) -> torch.nn.Module:
+    """One network for the tests that do not test loading; trackers keep no state in it."""
+    return load_checkpoint(checkpoint)
+
+
+def make_tracker(model: torch.nn.Module, **changes) -> Tracker:
+    """A CPU tracker on the shared network; the enhancer is off unless a test is about it (it is slow)."""
+    changes.setdefault("enhance_mode", "never")
+    return Tracker(TrackerConfig(device="cpu", **changes), model=model)
+
+
+def scene(level: int, shift: int = 0, seed: int = 0) -> np.ndarray:
+    """A 240x320 textured frame of mean ``level`` with a brighter target box moved ``shift`` px right."""
+    rng = np.random.default_rng(seed)
+    frame = np.clip(rng.normal(level, level * 0.3 + 1, (240, 320, 3)), 0, 255).astype(np.uint8)
+    x, y, w, h = (int(v) for v in BOX)
+    frame[y:y + h, x + shift:x + shift + w] = np.clip(level * 1.8 + 20, 0, 255)
+    return frame
+
+
+def count_calls(monkeypatch, obj, name: str) -> list[int]:
+    """Wrap the real method ``obj.name`` (for this test only) so its calls are counted."""
+    counter = [0]
+    original = getattr(obj, name)
+
+    def counted(*args, **kwargs):
+        counter[0] += 1
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(obj, name, counted)
+    return counter
+
+
+def test_life_cycle_idle_tracking_reset(checkpoint):
+    tracker = Tracker(TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never"))
+    assert tracker.state is TrackState.IDLE and tracker.device == "cpu"
+    with pytest.raises(RuntimeError, match="initialize"):
+        tracker.update(scene(120))
+    first = tracker.initialize(scene(120), BOX, prompt="a grey car")
+    assert isinstance(first, TrackResult) and first.state is TrackState.TRACKING and first.box == BOX
+    for shift in (2, 4, 6):
+        result = tracker.update(scene(120, shift))
+        x, y, w, h = result.box
+        assert result.state in (TrackState.TRACKING, TrackState.LOST)
+        assert 0 <= x and 0 <= y and x + w <= 320 and y + h <= 240 and min(w, h) >= 10.0
+        assert 0.0 <= result.score <= 1.0
+        assert set(result.timings_ms) == {"crop", "enhance", "network", "post", "total"}
+        assert all(v >= 0 for v in result.timings_ms.values())
+        assert result.enhanced_crop is None
+    tracker.reset()
+    assert tracker.state is TrackState.IDLE and tracker.prompt == "a grey car"
+    with pytest.raises(RuntimeError):
+        tracker.update(scene(120))
+
+
+def test_auto_device_prefers_cuda(model):
+    tracker = Tracker(TrackerConfig(device="auto"), model=model)
+    assert tracker.device == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert next(tracker.model.parameters()).device.type == tracker.device
+
+
+def test_same_frames_give_the_same_boxes(checkpoint):
+    runs = []
+    for _ in range(2):
+        tracker = Tracker(TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never"))
+        tracker.initialize(scene(100), BOX, prompt="white van")
+        runs.append([tracker.update(scene(100, s)) for s in (3, 6, 9)])
+    assert [(r.box, r.score, r.state) for r in runs[0]] == [(r.box, r.score, r.state) for r in runs[1]]
+
+
+def test_lost_widens_the_search_and_recovers_when_the_score_returns(model):
+    # score_threshold 1.0: every frame is a miss. The sigmoid score is always below 1.
+    tracker = make_tracker(model, score_threshold=1.0, lost_frames=3, enhance_mode="never",
+                           search_factor=4.0, lost_search_factor=7.0)
+    tracker.initialize(scene(120), BOX)
+    states = [tracker.update(scene(120, 4)).state for _ in range(2)]
+    assert states == [TrackState.TRACKING, TrackState.TRACKING]
+    lost = tracker.update(scene(120, 4))
+    assert lost.state is TrackState.LOST and lost.low_score_frames == 3
+    assert lost.box == BOX  # no frame was confident: the last confident box is the initial one
+    # While lost, the search is 7x the last confident box, centred on it, exactly.
+    frame = scene(120, 8)
+    still_lost = tracker.update(frame, want_enhanced=True)
+    assert still_lost.state is TrackState.LOST and not still_lost.enhanced
+    np.testing.assert_array_equal(still_lost.enhanced_crop, sample_target(frame, BOX, 7.0, 256)[0])
+    # The score returns (any score is >= 0): found again at once, the miss count cleared.
+    tracker.reconfigure(tracker.config.replace(score_threshold=0.0))
+    found = tracker.update(scene(120, 8))
+    assert found.state is TrackState.TRACKING and found.low_score_frames == 0
+    # Tracking again: the search is 4x around the box just found.
+    frame = scene(120, 8)
+    result = tracker.update(frame, want_enhanced=True)
+    np.testing.assert_array_equal(result.enhanced_crop, sample_target(frame, found.box, 4.0, 256)[0])
+
+
+def test_enhancer_runs_on_dark_crops_only_in_auto_mode(model, monkeypatch):
+    tracker = make_tracker(model, enhance_mode="auto", enhance_threshold=0.25)
+    calls = count_calls(monkeypatch, model, "enhance")
+    tracker.initialize(scene(150), BOX)
+    assert calls[0] == 1  # the template, once, so the first dark frame costs no more than the others
+    bright = tracker.update(scene(150, 2), want_enhanced=True)
+    assert not bright.enhanced and bright.brightness > 0.25 and calls[0] == 1
+    assert bright.enhanced_crop.dtype == np.uint8 and bright.enhanced_crop.shape == (256, 256, 3)
+    dark = tracker.update(scene(25, 4), want_enhanced=True)
+    assert dark.enhanced and dark.brightness < 0.25 and calls[0] == 2
+    plain = sample_target(scene(25, 4), bright.box, 4.0, 256)[0]
+    assert dark.enhanced_crop.shape == (256, 256, 3) and not np.array_equal(dark.enhanced_crop, plain)
+
+
+@pytest.mark.parametrize("mode, expected", [("always", True), ("never", False)])
+def test_forced_enhancer_modes(model, monkeypatch, mode, expected):
+    tracker = make_tracker(model, enhance_mode=mode)
+    calls = count_calls(monkeypatch, model, "enhance")
+    tracker.initialize(scene(25), BOX)
+    results = [tracker.update(scene(level, 2)) for level in (25, 200)]
+    assert [r.enhanced for r in results] == [expected, expected]
+    assert calls[0] == (3 if expected else 0)
+
+
+def test_prompt_is_encoded_once_per_change_and_the_template_is_kept(model, monkeypatch):
+    tracker = make_tracker(model)
+    calls = count_calls(monkeypatch, model, "encode_prompt")
+    tracker.initialize(scene(120), BOX)
+    assert calls[0] == 0  # no prompt, no language
+    tracker.set_prompt("red boat on the left")
+    tracker.set_prompt("red boat on the left ")  # same text
+    changed = tracker.update(scene(120, 3))
+    tracker.update(scene(120, 3))
+    assert calls[0] == 1
+    tracker.initialize(scene(120), BOX)  # prompt=None keeps the prompt
+    assert calls[0] == 1 and tracker.prompt == "red boat on the left"
+    tracker.set_prompt("")
+    tracker.update(scene(120, 3))
+    assert calls[0] == 1 and tracker.prompt == ""
+    # Same template, same prompt from the start: the same first answer as after the change.
+    fresh = make_tracker(model)
+    fresh.initialize(scene(120), BOX, prompt="red boat on the left")
+    again = fresh.update(scene(120, 3))
+    assert (again.box, again.score) == (changed.box, changed.score)
+
+
+def test_prompt_changes_the_answer(model):
+    answers = []
+    for prompt in ("", "a swimmer", "a truck"):
+        tracker = make_tracker(model)
+        tracker.initialize(scene(120), BOX, prompt=prompt)
+        answers.append(tracker.update(scene(120, 3)).score)
+    assert len(set(answers)) == 3
+
+
+def test_bad_frames_are_rejected_naming_the_problem(model):
+    tracker = make_tracker(model)
+    bad = [(np.zeros((240, 320, 3), np.float32), "dtype"), (np.zeros((240, 320), np.uint8), "shape"),
+           (np.zeros((240, 320, 4), np.uint8), "shape"), (np.zeros((0, 320, 3), np.uint8), "empty"),
+           ([[0, 0, 0]], "numpy")]
+    for frame, match in bad:
+        with pytest.raises(ValueError, match=match):
+            tracker.initialize(frame, BOX)
+    assert tracker.state is TrackState.IDLE
+    tracker.initialize(scene(120), BOX)
+    for frame, match in bad:
+        with pytest.raises(ValueError, match=match):
+            tracker.update(frame)
+    assert tracker.update(scene(120)).state is TrackState.TRACKING  # still usable
+
+
+@pytest.mark.parametrize("box, match", [
+    ((400.0, 10.0, 20.0, 20.0), "outside"), ((-30.0, 10.0, 20.0, 20.0), "outside"),
+    ((10.0, 10.0, 0.0, 20.0), "width"), ((10.0, 10.0, 20.0), "box"),
+])
+def test_bad_boxes_are_rejected_naming_the_box(model, box, match):
+    tracker = make_tracker(model)
+    with pytest.raises(ValueError, match=match):
+        tracker.initialize(scene(120), box)
+    assert tracker.state is TrackState.IDLE
+
+
+def test_reconfigure_keeps_the_track_and_rejects_a_missing_checkpoint(model):
+    tracker = make_tracker(model)
+    tracker.initialize(scene(120), BOX, prompt="kayak")
+    tracker.reconfigure(tracker.config.replace(enhance_mode="always", lost_frames=9))
+    result = tracker.update(scene(120, 2))
+    assert result.enhanced and tracker.state is TrackState.TRACKING and tracker.prompt == "kayak"
+    with pytest.raises(Exception, match="missing.pt"):
+        tracker.reconfigure(tracker.config.replace(checkpoint="/nonexistent/missing.pt"))
+    assert tracker.config.checkpoint == "tiny" and tracker.config.lost_frames == 9
