@@ -92,3 +92,32 @@ def test_clip_box_keeps_a_usable_box_inside_the_frame():
 def test_bad_box_is_rejected_with_its_value(box):
     with pytest.raises(ValueError, match="box"):
         sample_target(np.zeros((10, 10, 3), np.uint8), box, 2.0, 16)
+
+
+def test_crop_at_scale_one_is_an_exact_copy_of_the_frame_region():
+    frame = np.random.default_rng(3).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    crop, resize_factor, pad_mask = sample_target(frame, (50, 30, 20, 20), area_factor=2.0, output_size=40)
+    assert resize_factor == 1.0 and not pad_mask.any()
+    np.testing.assert_array_equal(crop, frame[20:60, 40:80])
+
+
+def test_ground_truth_crop_of_a_real_frame(shared_data):
+    import cv2
+
+    sequence = shared_data / "tracking" / "otb_Crossing"
+    if not sequence.is_dir():
+        pytest.skip(f"{sequence} not found")
+    frame = cv2.cvtColor(cv2.imread(str(sorted((sequence / "img").iterdir())[0])), cv2.COLOR_BGR2RGB)
+    x, y, w, h = (float(v) for v in (sequence / "groundtruth_rect.txt").read_text().splitlines()[0].split(","))
+    side = 2 * round(math.sqrt(w * h) / 2)  # even, so the square around a whole-pixel centre is whole pixels
+    left, top = round(x + w / 2) - side // 2, round(y + h / 2) - side // 2
+    square = (left, top, side, side)
+    crop, _, pad_mask = sample_target(frame, square, 1.0, side)
+    assert not pad_mask.any()
+    np.testing.assert_array_equal(crop, frame[top:top + side, left:left + side])
+    # Resized to 128, the crop is what OpenCV's resize of that region gives (same pixel-centre convention),
+    # except in the outermost pixels, where resize replicates the region's edge and the crop sees the frame.
+    crop, _, _ = sample_target(frame, square, 1.0, 128)
+    reference = cv2.resize(frame[top:top + side, left:left + side], (128, 128), interpolation=cv2.INTER_LINEAR)
+    inner = (slice(4, -4), slice(4, -4))
+    assert np.abs(crop[inner].astype(int) - reference[inner].astype(int)).max() <= 1
