@@ -68,6 +68,7 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
         tracker.update(scene(120))
     first = tracker.initialize(scene(120), BOX, prompt="a grey car")
     assert isinstance(first, TrackResult) and first.state is TrackState.TRACKING and first.box == BOX
+    assert set(first.timings_ms) == {"crop", "enhance", "network", "post", "total"}
     for shift in (2, 4, 6):
         result = tracker.update(scene(120, shift))
         x, y, w, h = result.box

@@ -217,15 +217,22 @@ class Tracker:
             crop, _, pad_mask = sample_target(frame, box, cfg.template_factor, self._model.config.template_size)
             brightness = crop_brightness(crop, pad_mask)
             enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
-            templates = self._template_tensors(crop, cfg.enhance_mode)
+            plain = self._to_tensor(crop)
+            cropped = time.perf_counter()
+            templates = {False: plain}
+            if cfg.enhance_mode is not EnhanceMode.NEVER:  # once here, so a dark frame later costs no more
+                templates[True] = self._model.enhance(plain)
+                self._sync()
+            done = time.perf_counter()
             self._template_crop, self._templates = crop, templates
             self._box = self._confident_box = box
             self._warned_non_finite = False
             self._monitor.start()
-            total = (time.perf_counter() - start) * 1e3
+            timings = {"crop": (cropped - start) * 1e3, "enhance": (done - cropped) * 1e3, "network": 0.0,
+                       "post": 0.0, "total": (done - start) * 1e3}
             return TrackResult(box=clip_box(box, frame.shape[0], frame.shape[1], cfg.min_box_size), score=1.0,
                                state=self._monitor.state, enhanced=enhanced, enhanced_crop=None,
-                               timings_ms={"total": total}, brightness=brightness)
+                               timings_ms=timings, brightness=brightness)
 
     def set_prompt(self, prompt: str) -> None:
         """Change the language prompt: encoded once here, reused every frame; the template is kept."""
@@ -311,8 +318,8 @@ class Tracker:
             if changed:
                 self._windows = {}
                 self._text_feat = self._encode(self._prompt)
-                if self._template_crop is not None:
-                    self._templates = self._template_tensors(self._template_crop, config.enhance_mode)
+                if self._template_crop is not None:  # the enhanced one follows on demand
+                    self._templates = {False: self._to_tensor(self._template_crop)}
 
     # --- internals ----------------------------------------------------------------------------------------
 
@@ -342,14 +349,6 @@ class Tracker:
         if not prompt:
             return None
         return self._model.encode_prompt(prompt, self._device)
-
-    def _template_tensors(self, crop: np.ndarray, mode: EnhanceMode) -> dict[bool, torch.Tensor]:
-        """Plain template, and unless the enhancer is off the enhanced one too: computed once, at the start,
-        so the first dark frame costs no more than the others."""
-        plain = self._to_tensor(crop)
-        if mode is EnhanceMode.NEVER:
-            return {False: plain}
-        return {False: plain, True: self._model.enhance(plain)}
 
     def _template(self, enhanced: bool) -> torch.Tensor:
         """The template in the same domain as the search crop: enhanced search, enhanced template."""
