@@ -80,9 +80,16 @@ class BagPlayer:
     def stop(self) -> None:
         self._stop.set()
 
+    @property
+    def image_topics(self) -> list[str]:
+        return [t for t in self.topics if self.reader.topics[t] in T.IMAGE_TYPES]
+
     def wait_for_subscribers(self, timeout: float, topics: Sequence[str] | None = None) -> list[str]:
-        """Wait until each of ``topics`` (default: all played) has a subscriber; returns those still without."""
-        wanted = list(topics) if topics is not None else list(self._pubs)
+        """Wait until each of ``topics`` (default: the image topics) has a subscriber; returns those without."""
+        wanted = list(topics) if topics is not None else self.image_topics
+        unknown = sorted(set(wanted) - set(self._pubs))
+        if unknown:
+            raise BagError(f"cannot wait for subscribers of {unknown}: not among the played topics {self.topics}")
         deadline = time.monotonic() + timeout
         while True:
             missing = [t for t in wanted if self._pubs[t].get_subscription_count() == 0]
@@ -139,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clock-hz", type=float, default=40.0, help="/clock rate between messages (default 40)")
     p.add_argument("--best-effort", action="store_true", help="offer the image topics best effort")
     p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="SECONDS",
-                   help="first wait up to this long until every played topic has a subscriber")
+                   help="first wait up to this long until the --wait-topics have a subscriber")
+    p.add_argument("--wait-topics", nargs="+", help="topics --wait-subscribers waits for (default: the image topics)")
     p.add_argument("--linger", type=float, default=0.5, metavar="SECONDS",
                    help="keep the publishers up this long after the last message (reliable delivery)")
     return p
@@ -161,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         player = BagPlayer(node, reader, rate=args.rate, topics=args.topics, remap=remap,
                            clock=not args.no_clock, clock_hz=args.clock_hz, best_effort_images=args.best_effort)
         if args.wait_subscribers > 0:
-            missing = player.wait_for_subscribers(args.wait_subscribers)
+            missing = player.wait_for_subscribers(args.wait_subscribers, args.wait_topics)
             if missing:
                 log.warning("no subscriber after %.1f s on %s; playing anyway", args.wait_subscribers, missing)
         print(f"playing {args.bag} at rate {args.rate:g}: {reader.describe()}", flush=True)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import queue
 import signal
 import sys
 import threading
@@ -24,7 +25,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from mambatrack_ros.bag.io import BagError, BagWriter, message_class
+from mambatrack_ros.bag.io import BagError, BagWriter, message_class, typestore
 
 log = logging.getLogger(__name__)
 
@@ -41,46 +42,97 @@ def subscriber_qos(node: Node, topic: str) -> QoSProfile:
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
+class BagThread:
+    """Owns a BagWriter on a thread of its own and writes what is queued to it, in order.
+
+    sqlite3 connections work only on the thread that made them, and a callback that waits for the disk
+    would hold up the executor; so callbacks only queue. Errors of the writer are logged, not raised into
+    the callbacks.
+    """
+
+    def __init__(self, path: Path, storage: str = "mcap") -> None:
+        self._queue: queue.Queue = queue.Queue()
+        self._ready = threading.Event()
+        self._error: BagError | None = None
+        self._thread = threading.Thread(target=self._run, args=(Path(path), storage), name="bag-writer", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+        if self._error is not None:
+            raise self._error
+
+    def _run(self, path: Path, storage: str) -> None:
+        try:
+            writer = BagWriter(path, storage)
+        except BagError as err:
+            self._error = err
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            while (item := self._queue.get()) is not None:
+                op, args = item
+                try:
+                    getattr(writer, op)(*args)
+                except BagError as err:
+                    log.error("%s", err)
+        finally:
+            writer.close()
+
+    def add_topic(self, topic: str, msgtype: str) -> None:
+        self._queue.put(("add_topic", (topic, msgtype)))
+
+    def write_raw(self, topic: str, stamp_ns: int, raw: bytes) -> None:
+        self._queue.put(("write_raw", (topic, stamp_ns, raw)))
+
+    def close(self, timeout: float = 60.0) -> None:
+        """Write what is queued, finish the bag, and stop the thread."""
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+
 class BagRecorder:
-    """Records topics seen by ``node`` into ``writer``; callbacks run on the node's executor.
+    """Records topics seen by ``node`` into a new bag at ``path``; callbacks run on the node's executor.
 
     ``topics=None`` records every topic (except /rosout and /parameter_events); otherwise the listed ones,
     each subscribed once it has a publisher. ``on_message(topic, record_ns, raw)`` sees every message.
     """
 
-    def __init__(self, node: Node, writer: BagWriter, topics: Sequence[str] | None = None, *,
-                 discovery_period: float = 0.2,
+    def __init__(self, node: Node, path: str | Path, topics: Sequence[str] | None = None, *,
+                 storage: str = "mcap", discovery_period: float = 0.2,
                  on_message: Callable[[str, int, bytes], None] | None = None) -> None:
-        self.node, self.writer = node, writer
+        self.node = node
         self.topics = None if topics is None else [t if t.startswith("/") else "/" + t for t in topics]
         self.counts: dict[str, int] = {}
         self._on_message = on_message
         self._subs: dict[str, object] = {}
         self._lock = threading.Lock()
         self._closed = False
+        self._bag = BagThread(Path(path), storage)
         self.discover()
         self._timer = node.create_timer(discovery_period, self.discover)
 
     @property
     def subscribed(self) -> list[str]:
-        return sorted(self._subs)
+        return sorted(t for t, sub in self._subs.items() if sub is not None)
 
     def discover(self) -> None:
         """Subscribe to wanted topics that have appeared since the last look."""
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self._subs or not self._wanted(topic):
                 continue
+            self._subs[topic] = None  # decided once: recorded from now on, or refused with one warning
             if len(types) != 1:
                 log.warning("topic %s has several types %s; not recorded", topic, types)
-                self._subs[topic] = None
+                continue
+            if types[0] not in typestore().types:
+                log.warning("topic %s not recorded: no message definition of %s is known", topic, types[0])
                 continue
             try:
-                self.writer.add_topic(topic, types[0])
                 cls = message_class(types[0])
             except BagError as err:
                 log.warning("topic %s not recorded: %s", topic, err)
-                self._subs[topic] = None
                 continue
+            self._bag.add_topic(topic, types[0])
             self.counts[topic] = 0
             self._subs[topic] = self.node.create_subscription(
                 cls, topic, lambda raw, t=topic: self._record(t, raw), subscriber_qos(self.node, topic), raw=True)
@@ -94,20 +146,20 @@ class BagRecorder:
         with self._lock:
             if self._closed:
                 return
-            self.writer.write_raw(topic, stamp, raw)
+            self._bag.write_raw(topic, stamp, raw)
             self.counts[topic] += 1
         if self._on_message is not None:
             self._on_message(topic, stamp, raw)
 
     def close(self) -> None:
-        """Stop recording and finish the bag."""
+        """Stop recording and finish the bag (call with the executor stopped, or from its thread)."""
         with self._lock:
             self._closed = True
         self.node.destroy_timer(self._timer)
         for sub in self._subs.values():
             if sub is not None:
                 self.node.destroy_subscription(sub)
-        self.writer.close()
+        self._bag.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,15 +180,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if bool(args.topics) == args.all:
         print("mambatrack-record: error: give topics to record, or --all (not both)", file=sys.stderr)
         return 2
-    try:
-        writer = BagWriter(args.output, args.storage)
-    except BagError as err:
-        print(f"mambatrack-record: error: {err}", file=sys.stderr)
-        return 1
     rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("mambatrack_record",
                 parameter_overrides=[Parameter("use_sim_time", value=True)] if args.use_sim_time else [])
-    recorder = BagRecorder(node, writer, None if args.all else args.topics)
+    try:
+        recorder = BagRecorder(node, args.output, None if args.all else args.topics, storage=args.storage)
+    except BagError as err:
+        print(f"mambatrack-record: error: {err}", file=sys.stderr)
+        node.destroy_node()
+        rclpy.try_shutdown()
+        return 1
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     stop = threading.Event()

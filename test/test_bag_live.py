@@ -1,0 +1,77 @@
+"""The player drives the live node in another process over real DDS; the recorder captures its detections;
+the recorder command records what the player publishes."""
+import threading
+
+import numpy as np
+from rclpy.serialization import deserialize_message
+from vision_msgs.msg import Detection2DArray
+
+from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.io import BagReader
+from mambatrack_ros.bag.record import BagRecorder
+from mambatrack_ros.bag.tracking_bag import write_tracking_bag
+from msg_adapters import frame_of, stamp_ns
+from msg_adapters.detections import detections_to_tracks
+from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
+
+ROI = (60.0, 100.0, 40.0, 40.0)
+
+
+def _bag(path, frames: int = 4):
+    write_tracking_bag(path, [moving_square(i) for i in range(frames)], 10.0, prompt="yellow box", init_box=ROI)
+    with BagReader(path) as r:
+        return [stamp_ns(r.decode(m).header) for m in r.messages([T.IMAGE])]
+
+
+def test_player_drives_the_node_and_recorder_captures_detections(tmp_path):
+    stamps = _bag(tmp_path / "in")
+    ckpt = random_checkpoint(tmp_path)
+    node = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-r", "image:=/camera/image",
+                        "-p", f"checkpoint:={ckpt}", "-p", "device:=cpu", "-p", "enhance_mode:=never",
+                        "-p", "image_reliability:=reliable", "-p", "score_threshold:=0.0"], tmp_path / "node.log")
+    seen: list[int] = []
+    lock = threading.Lock()
+
+    def on_message(topic: str, record_ns: int, raw: bytes) -> None:
+        with lock:
+            seen.append(stamp_ns(deserialize_message(raw, Detection2DArray).header))
+
+    with node, RosClient("bag_live_test") as client:
+        node.wait_for_log(r"mambatrack ready", timeout=180)
+        recorder = BagRecorder(client.node, tmp_path / "out", [T.DETECTIONS], on_message=on_message)
+        wait_until(lambda: T.DETECTIONS in recorder.subscribed, 30, what="recorder subscribed to /detections")
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--wait-subscribers", "20",
+                              "--topics", T.IMAGE, T.PROMPT, T.ROI], tmp_path / "play.log")
+        with player:
+            player.proc.wait(60)
+            assert player.proc.returncode == 0, player.log_text()
+        # Newest wins in the node's mailbox: frames may be dropped, but the last one is always processed.
+        wait_until(lambda: stamps[-1] in seen, 120, what="the detections of the last frame")
+        client.executor.shutdown(timeout_sec=2.0)
+        recorder.close()
+    assert "played 6 messages" in player.log_text()
+    assert "prompt set: 'yellow box'" in node.log_text()
+    with BagReader(tmp_path / "out") as r:
+        got = [r.decode(m) for m in r.messages([T.DETECTIONS])]
+    assert got and {stamp_ns(d.header) for d in got} <= set(stamps)
+    first = detections_to_tracks(got[0])
+    assert first and first[0].box == ROI, "the ROI started the track (on the first frame the node took)"
+
+
+def test_record_command_records_the_player(tmp_path):
+    _bag(tmp_path / "in", frames=3)
+    rec = NodeProcess(["-m", "mambatrack_ros.bag.record", T.IMAGE, T.PROMPT, "/clock", "-o",
+                       str(tmp_path / "rec"), "--storage", "sqlite3"], tmp_path / "rec.log")
+    with rec:
+        rec.wait_for_log(r"recording /camera/image /prompt /clock to", 60)
+        # The player waits until the recorder has subscribed to each of its topics, then plays.
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--rate", "2",
+                              "--wait-subscribers", "20"], tmp_path / "play.log")
+        with player:
+            player.proc.wait(60)
+        assert rec.stop() == 0, rec.log_text()
+    assert "recorded" in rec.log_text()
+    with BagReader(tmp_path / "rec") as r:
+        assert r.counts[T.IMAGE] == 3 and r.counts[T.PROMPT] == 1 and r.counts["/clock"] >= 3
+        frames = [frame_of(r.decode(m)) for m in r.messages([T.IMAGE])]
+    assert all(np.array_equal(f, moving_square(i)) for i, f in enumerate(frames))
