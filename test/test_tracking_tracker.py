@@ -6,6 +6,9 @@ determinism. Scores with a known outcome come from the thresholds (a score is al
 """
 from __future__ import annotations
 
+import copy
+import logging
+
 import numpy as np
 import pytest
 import torch
@@ -215,3 +218,18 @@ def test_reconfigure_keeps_the_track_and_rejects_a_missing_checkpoint(model):
     with pytest.raises(Exception, match="missing.pt"):
         tracker.reconfigure(tracker.config.replace(checkpoint="/nonexistent/missing.pt"))
     assert tracker.config.checkpoint == "tiny" and tracker.config.lost_frames == 9
+
+
+def test_non_finite_network_output_counts_as_a_miss_at_the_previous_box(model, caplog):
+    broken = copy.deepcopy(model)
+    with torch.no_grad():
+        for parameter in broken.parameters():
+            parameter.fill_(float("nan"))
+    tracker = make_tracker(broken, lost_frames=2)
+    tracker.initialize(scene(120), BOX)
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.tracking.tracker"):
+        results = [tracker.update(scene(120, 2)) for _ in range(3)]
+    assert [r.score for r in results] == [0.0, 0.0, 0.0]
+    assert [r.box for r in results] == [BOX, BOX, BOX]
+    assert [r.state for r in results] == [TrackState.TRACKING, TrackState.LOST, TrackState.LOST]
+    assert sum("non-finite" in r.getMessage() for r in caplog.records) == 1

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mambatrack_ros.tracking.crops import Box, box_to_crop, clip_box, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.crops import Box, clip_box, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
@@ -268,11 +268,12 @@ class Tracker:
             window = None if lost else self._window(score_map.shape[-1])
             (cx, cy, w, h), score = decode_response(score_map, out["size_map"], out["offset_map"], window)
             crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
-            if not all(math.isfinite(v) for v in (score, *crop_box)):
+            if all(math.isfinite(v) for v in (score, *crop_box)):
+                predicted = map_box_back(crop_box, source, resize_factor, size)
+            else:
                 self._warn_non_finite(score, crop_box)
-                score, crop_box = 0.0, box_to_crop(source, source, resize_factor, size)
-            predicted = clip_box(map_box_back(crop_box, source, resize_factor, size), height, width,
-                                 cfg.min_box_size)
+                score, predicted = 0.0, source
+            predicted = clip_box(predicted, height, width, cfg.min_box_size)
             state = self._monitor.observe(score)
             if score >= cfg.score_threshold:
                 self._confident_box = predicted
