@@ -10,6 +10,7 @@ started on the sequence's first ground-truth box. Torch runs on 2 threads, like 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 from pathlib import Path
@@ -65,7 +66,9 @@ def main() -> int:
         print(f"skipped: no frames at {sequence}")
         return 0
     torch.set_num_threads(args.threads)
-    print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads\n")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads, "
+          f"load average {load} (on a shared machine the figures scale with it)\n")
     print("| preset | weights | device | enhancer | frames | mean ms | median ms | p90 ms | fps | "
           + " | ".join(f"{s} ms" for s in STAGES) + " |")
     print("|" + "---|" * (9 + len(STAGES)))
