@@ -181,7 +181,11 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
     data = np.frombuffer(msg.data, dtype=np.uint8)
     if data.size == 0:
         raise ImageFormatError(_CIMG, "data", "0 bytes", "empty")
-    decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    try:
+        decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as err:  # e.g. a header declaring more pixels than OpenCV's safety limit
+        reason = str(err).strip().splitlines()[-1]
+        raise ImageFormatError(_CIMG, "data", f"{data.size} bytes", f"OpenCV refused to decode it: {reason}") from None
     if decoded is None or decoded.size == 0:
         raise ImageFormatError(_CIMG, "data", f"{data.size} bytes", f"not a decodable {fmt or 'jpeg/png'} image")
     if decoded.dtype == np.uint16:

@@ -194,6 +194,18 @@ def test_bad_compressed_images(fmt, data, field):
     assert err.value.field == field
 
 
+def test_compressed_image_claiming_too_many_pixels_is_a_format_error():
+    import struct
+    import zlib
+
+    png = bytearray(cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes())
+    png[16:24] = struct.pack(">II", 200_000, 200_000)  # IHDR width, height
+    png[29:33] = struct.pack(">I", zlib.crc32(bytes(png[12:29])) & 0xFFFFFFFF)
+    with pytest.raises(ImageFormatError, match="OpenCV refused") as err:
+        compressed_to_rgb(CompressedImage(format="png", data=bytes(png)))
+    assert err.value.field == "data"
+
+
 def test_roi_round_trip_and_refusals():
     assert roi_to_box(RegionOfInterest(x_offset=3, y_offset=4, width=20, height=10)) == (3.0, 4.0, 20.0, 10.0)
     roi = box_to_roi((2.6, 3.4, 10.2, 5.0))

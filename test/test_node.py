@@ -67,18 +67,18 @@ class Harness:
                     raise AssertionError(f"no detections for stamp {stamp} in {timeout} s\n"
                                          f"{self.proc.log_text()[-3000:]}") from None
 
-    def tracking(self, timeout: float = 90.0) -> Detection2DArray:
+    def tracking(self, timeout: float = 90.0, frame=None) -> Detection2DArray:
         """Send frames until one comes back with a detection (the ROI may land one frame late)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            out = self.result(self.image())
+            out = self.result(self.image(frame=frame))
             if out.detections:
                 return out
         raise AssertionError("no non-empty detections")
 
-    def start(self, box=ROI) -> Detection2DArray:
+    def start(self, box=ROI, frame=None) -> Detection2DArray:
         self.roi_pub.publish(box_to_roi(box))
-        return self.tracking()
+        return self.tracking(frame=frame)
 
     def set_parameter(self, name: str, value) -> tuple[bool, str]:
         kinds = {bool: (ParameterType.PARAMETER_BOOL, "bool_value"),
@@ -299,9 +299,8 @@ def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
     """60 Hz of 1920x1080 rgb8 for 10 s: the node must drop, not queue."""
     big_h, big_w = 1080, 1920
     frame = moving_square(0, big_h, big_w)
-    harness.start((360.0, 450.0, 240.0, 180.0))
+    harness.start((360.0, 450.0, 240.0, 180.0), frame)
     msg = harness.image(frame=frame)
-    harness.result(msg)
     rss0 = harness.proc.rss_bytes()
     before = harness.status(lambda s: True).values
     dropped0, received0 = int(before["frames_dropped"]), int(before["frames_received"])

@@ -1,0 +1,67 @@
+"""A failing worker step is logged, shown on /diagnostics as an error, and the node keeps serving.
+
+The node runs in this process here (its own rclpy context), so the test can run one real worker step that
+fails: ``Tracker.update`` refuses to run while idle. Everything else crosses DDS as in test_node.py.
+"""
+from __future__ import annotations
+
+import threading
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import Image, RegionOfInterest
+from vision_msgs.msg import Detection2DArray
+
+from mambatrack_ros.node.node import MambaTrackNode
+from msg_adapters import box_to_roi, make_header, rgb_to_image, stamp_ns
+from msg_adapters.diagnostics import read_diagnostics
+from ros_helpers import RosClient, moving_square, random_checkpoint
+
+
+def test_worker_exception_is_reported_and_the_node_keeps_serving(tmp_path, capfd):
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    node = MambaTrackNode(context=context, parameter_overrides=[
+        Parameter("checkpoint", value=random_checkpoint(tmp_path)), Parameter("device", value="cpu"),
+        Parameter("diagnostics_period", value=0.2), Parameter("image_reliability", value="reliable")])
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
+    spin.start()
+    try:
+        with RosClient("errors_test") as client:
+            diagnostics = client.collect(DiagnosticArray, "/diagnostics", 10)
+            detections = client.collect(Detection2DArray, "detections", 10)
+            node._guarded(node._pipeline.tracker.update, moving_square(0))  # the worker's error path, for real
+
+            def failed(msg):
+                return any(s.level == "error" and "RuntimeError" in s.message and s.values["worker_errors"] == "1"
+                           for s in read_diagnostics(msg))
+            diagnostics.wait_for(failed, 30, what="an error status")
+            assert "worker error (node keeps running): RuntimeError" in capfd.readouterr().err
+
+            reliable = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+            camera = client.publisher(Image, "image", reliable)
+            roi = client.publisher(RegionOfInterest, "init_roi", reliable)
+            client.wait_for_subscribers(camera)
+            client.wait_for_subscribers(roi)
+            roi.publish(box_to_roi((60.0, 100.0, 40.0, 40.0)))
+            deadline = time.monotonic() + 90
+            while True:  # the ROI may reach the worker one frame after the first image
+                stamp = time.time_ns()
+                camera.publish(rgb_to_image(moving_square(1), make_header(stamp, "camera")))
+                out = detections.wait_for(lambda m: stamp_ns(m.header) == stamp, 60, what="detections")
+                if out.detections or time.monotonic() > deadline:
+                    break
+            assert len(out.detections) == 1
+    finally:
+        node.close()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        spin.join(5)
