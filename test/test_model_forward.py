@@ -9,7 +9,9 @@ from mambatrack_ros.model.cmm import CrossModalMamba
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    return build_model(get_preset("tiny").replace(depth=2, lm_layers=1, template_size=32, search_size=64))
+    config = get_preset("tiny").replace(depth=2, lm_layers=1, template_size=32, search_size=64,
+                                        mlle_num_blocks=(1, 1, 1))  # every enhancer level has an IFSSM
+    return build_model(config)
 
 
 def test_forward_shapes_and_dtypes(model):
@@ -102,3 +104,22 @@ def test_one_optimiser_step_lowers_the_loss(model):
     optimiser.step()
     after, _ = loss_now()
     assert after.item() < before.item()
+
+
+def test_info_counts_scans_analytically_and_dense_ops_on_meta(capsys):
+    from mambatrack_ros.model.info import SCAN_FLOPS_PER_UPDATE, count_flops, main
+
+    cfg = get_preset("tiny").replace(depth=2, template_size=32, search_size=64)
+    with torch.device("meta"):
+        meta_model = build_model(cfg).eval()
+    template = torch.rand(1, 3, 32, 32, device="meta")
+    search = torch.rand(1, 3, 64, 64, device="meta")
+    dense, scan = count_flops(meta_model, "forward", template, search, None)
+    length = 4 + 16
+    vim = cfg.depth * (2 * cfg.expand * cfg.embed_dim) * length * cfg.d_state  # 2 directions per layer
+    cmm = (2 * cfg.cmm_expand * cfg.embed_dim) * length * cfg.cmm_d_state  # 2 branches
+    assert scan * 1e9 == pytest.approx((vim + cmm) * SCAN_FLOPS_PER_UPDATE)
+    patch_embed = 2 * 3 * 16 * 16 * cfg.embed_dim * length
+    assert dense * 1e9 > patch_embed
+    assert main(["--preset", "tiny"]) == 0
+    assert "15.9M" in capsys.readouterr().out

@@ -89,3 +89,34 @@ def test_mixer_initialisation_follows_mamba():
     assert dt.min() >= 1e-4 - 1e-7 and dt.max() <= 0.1 + 1e-6
     assert torch.equal(mixer.D_b, torch.ones(64))
     assert mixer.x_proj.weight.shape == (2 + 32, 64)  # dt_rank ceil(32 / 16) = 2, plus B and C
+
+
+def test_ss2d_scans_rows_columns_and_their_reverses():
+    from mambatrack_ros.model.mlle import SS2D
+
+    torch.manual_seed(3)
+    ss2d = SS2D(dim=4, d_state=3, expand=1).eval()
+    b, h, w = 1, 3, 5  # not square, so rows and columns cannot be confused
+    x = torch.randn(b, 4, h, w)
+    d = ss2d.d_inner
+    with torch.no_grad():
+        xz = torch.einsum("oc,bchw->bohw", ss2d.in_proj.weight, x)
+        x_in, z = xz[:, :d], xz[:, d:]
+        x_in = F.silu(ss2d.conv2d(x_in)).flatten(2)
+        index = torch.arange(h * w).view(h, w)
+        orders = [index.flatten(), index.T.flatten(), index.flatten().flip(0), index.T.flatten().flip(0)]
+        total = torch.zeros(b, d, h * w)
+        rank, n = ss2d.dt_projs_weight.shape[-1], ss2d.d_state
+        for k, order in enumerate(orders):
+            seq = x_in[:, :, order]
+            x_dbl = torch.einsum("cd,bdl->bcl", ss2d.x_proj_weight[k], seq)
+            delta = torch.einsum("dr,brl->bdl", ss2d.dt_projs_weight[k], x_dbl[:, :rank])
+            sl = slice(k * d, (k + 1) * d)
+            y = selective_scan_ref(seq, delta, -torch.exp(ss2d.A_logs[sl]), x_dbl[:, rank:rank + n],
+                                   x_dbl[:, rank + n:], ss2d.Ds[sl], None, ss2d.dt_projs_bias[k], True)
+            total[:, :, order] += y
+        y = F.layer_norm(total.transpose(1, 2), (d,), ss2d.out_norm.weight, ss2d.out_norm.bias)
+        y = y.transpose(1, 2).reshape(b, d, h, w) * F.silu(z)
+        expected = torch.einsum("oc,bchw->bohw", ss2d.out_proj.weight, y)
+        got = ss2d(x)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-4)

@@ -19,16 +19,30 @@ from .mamba import a_log_init, dt_rank_for, init_dt_proj, ssm_scan
 from .presets import ModelConfig
 
 
+def channel_layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
+    """LayerNorm over dim 1 of (B, C, ...) with `norm`'s weight and bias, without moving channels last:
+    torch's layer_norm over a handful of channels on 65536 rows is ~50x slower than these few ops."""
+    mean = x.mean(1, keepdim=True)
+    centred = x - mean
+    var = centred.pow(2).mean(1, keepdim=True)
+    shape = (1, -1) + (1,) * (x.dim() - 2)
+    return centred * torch.rsqrt(var + norm.eps) * norm.weight.view(shape) + norm.bias.view(shape)
+
+
+def pointwise(x: Tensor, linear: nn.Linear) -> Tensor:
+    """`linear` applied to the channels of (B, C, H, W) (a 1x1 convolution)."""
+    return F.conv2d(x, linear.weight[:, :, None, None], linear.bias)
+
+
 class ChannelLayerNorm(nn.Module):
     """LayerNorm over the channels of (B, C, H, W) (RetinexMamba `WithBias_LayerNorm`, key `body`)."""
 
     def __init__(self, dim: int) -> None:
         super().__init__()
-        self.body = nn.LayerNorm(dim)
+        self.body = nn.LayerNorm(dim, eps=1e-5)
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.layer_norm(x.permute(0, 2, 3, 1), self.body.normalized_shape, self.body.weight,
-                            self.body.bias, 1e-5).permute(0, 3, 1, 2)
+        return channel_layer_norm(x, self.body)
 
 
 class IlluminationAttention(nn.Module):
@@ -91,7 +105,7 @@ class IFA(nn.Module):
 
 class SS2D(nn.Module):
     """VMamba's 2D selective scan: 4 directions (rows, columns, and both reversed), run as ONE scan call
-    with 4 groups, summed back, LayerNorm, gated by SiLU(z). Input and output (B, H, W, C)."""
+    with 4 groups, summed back, LayerNorm, gated by SiLU(z). Kept channels-first (B, C, H, W) throughout."""
 
     def __init__(self, dim: int, d_state: int, expand: int = 2, d_conv: int = 3) -> None:
         super().__init__()
@@ -113,22 +127,24 @@ class SS2D(nn.Module):
         self.out_proj = nn.Linear(self.d_inner, dim, bias=False)
 
     def forward(self, x: Tensor) -> Tensor:
-        b, h, w, _ = x.shape
+        """(B, C, H, W) -> (B, C, H, W)."""
+        b, _, h, w = x.shape
         length, d = h * w, self.d_inner
-        x, z = self.in_proj(x).chunk(2, dim=-1)
-        x = F.silu(self.conv2d(x.permute(0, 3, 1, 2)))
+        x, z = pointwise(x, self.in_proj).chunk(2, dim=1)
+        x = F.silu(self.conv2d(x))
         rows = x.flatten(2)
         cols = x.transpose(2, 3).flatten(2)
         xs = torch.stack([rows, cols, rows.flip(-1), cols.flip(-1)], dim=1).reshape(b, 4 * d, length)
         y = ssm_scan(xs, 4, self.x_proj_weight, self.dt_projs_weight, self.dt_projs_bias.reshape(-1),
                      self.A_logs, self.Ds).reshape(b, 4, d, length).float()
-        cols_back = (y[:, 1] + y[:, 3].flip(-1)).reshape(b, d, w, h).transpose(2, 3).flatten(2)
-        y = (y[:, 0] + y[:, 2].flip(-1) + cols_back).transpose(1, 2).reshape(b, h, w, d)
-        return self.out_proj(self.out_norm(y).to(z.dtype) * F.silu(z))
+        cols_back = (y[:, 1] + y[:, 3].flip(-1)).reshape(b, d, w, h).transpose(2, 3)
+        y = (y[:, 0] + y[:, 2].flip(-1)).reshape(b, d, h, w) + cols_back
+        y = channel_layer_norm(y, self.out_norm).to(z.dtype) * F.silu(z)
+        return pointwise(y, self.out_proj)
 
 
 class PreNormFeedForward(nn.Module):
-    """RetinexMamba's LN + conv FFN (1x1 up, GELU, depthwise 3x3, GELU, 1x1 down); (B, H, W, C) in/out."""
+    """RetinexMamba's LN + conv FFN (1x1 up, GELU, depthwise 3x3, GELU, 1x1 down) on (B, C, H, W)."""
 
     def __init__(self, dim: int, mult: int) -> None:
         super().__init__()
@@ -140,7 +156,7 @@ class PreNormFeedForward(nn.Module):
         )
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.net(self.norm(x).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+        return self.net(channel_layer_norm(x, self.norm))
 
 
 class IFSSM(nn.Module):
@@ -154,12 +170,10 @@ class IFSSM(nn.Module):
         )
 
     def forward(self, x: Tensor, illu: Tensor) -> Tensor:
-        x = x.permute(0, 2, 3, 1)
         for ifa, ss2d, ffn in self.blocks:
-            y = ifa(x.permute(0, 3, 1, 2), illu).permute(0, 2, 3, 1)
-            x = ss2d(y) + x
+            x = ss2d(ifa(x, illu)) + x
             x = ffn(x) + x
-        return x.permute(0, 3, 1, 2)
+        return x
 
 
 class IlluminationEstimator(nn.Module):

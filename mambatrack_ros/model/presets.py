@@ -51,9 +51,12 @@ class ModelConfig:
             size = getattr(self, name)
             if size % self.stride:
                 raise ValueError(f"ModelConfig.{name}={size} is not a multiple of stride={self.stride}")
-        if len(self.mlle_num_blocks) != 3:
-            raise ValueError(f"ModelConfig.mlle_num_blocks={self.mlle_num_blocks!r} needs 3 entries "
-                             "(level 1, level 2, bottleneck)")
+        if len(self.mlle_num_blocks) != 3 or min(self.mlle_num_blocks) < 0:
+            raise ValueError(f"ModelConfig.mlle_num_blocks={self.mlle_num_blocks!r} needs 3 counts >= 0 "
+                             "(full resolution, half resolution, bottleneck)")
+        if self.mlle_n_feat % 4:
+            raise ValueError(f"ModelConfig.mlle_n_feat={self.mlle_n_feat} must be a multiple of 4 "
+                             "(the estimator's 5x5 conv has 4 groups)")
         if self.tokenizer not in ("gpt-neox-20b", "byte"):
             raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
 
@@ -93,14 +96,16 @@ class ModelConfig:
 
 PAPER = ModelConfig()
 
-# Same structure, sized for >= 30 frames/s on 2 CPU cores with the compiled scan. The byte-level tokenizer
-# keeps the language embedding tiny (264 x 128) and no pretrained language model exists at this size, so
-# the language encoder is trained. The enhancer is the paper's U-Net with 8 base channels and a small state:
-# its full-resolution IFSSM level dominates its cost at 256 x 256.
+# Same structure, sized for real time on 2 CPU cores with the compiled scan. The byte-level tokenizer keeps
+# the language embedding tiny (264 x 128); no pretrained language model exists at this size, so the
+# language encoder is trained. The enhancer is the paper's U-Net with 4 base channels and NO IFSSM block at
+# full resolution (num_blocks (0, 1, 1)): at 256 x 256 the full-resolution IFSSM level costs more than the
+# whole tracking network (measured: 210 vs 81 ms of CPU time per search crop with and without it), and its
+# cost is memory traffic of many small ops, so it does not shrink with the channel count.
 TINY = ModelConfig(
     preset="tiny",
     embed_dim=96,
-    depth=6,
+    depth=4,
     d_state=8,
     lm_d_model=128,
     lm_layers=2,
@@ -110,8 +115,8 @@ TINY = ModelConfig(
     tokenizer="byte",
     cmm_d_state=8,
     head_channels=64,
-    mlle_n_feat=8,
-    mlle_num_blocks=(1, 1, 1),
+    mlle_n_feat=4,
+    mlle_num_blocks=(0, 1, 1),
     mlle_d_state=4,
     mlle_expand=1,
     mlle_ffn_mult=2,

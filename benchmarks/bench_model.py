@@ -1,0 +1,112 @@
+"""Per-module CPU latency, frames per second and peak memory of the model presets.
+
+    .venv/bin/python benchmarks/bench_model.py                 # both presets, 2 threads
+    .venv/bin/python benchmarks/bench_model.py --preset tiny --iters 50
+
+Each preset runs in its own process so that its peak RSS is its own. Weights are random (speed does not
+depend on them). The figures depend on the machine and on its load: say which machine and how loaded.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from typing import Callable
+
+import torch
+
+from mambatrack_ros.model import build_model, get_preset
+from mambatrack_ros.model.selective_scan import fast_scan_available
+
+
+def median_ms(fn: Callable[[], object], iters: int, warmup: int = 2) -> tuple[float, float]:
+    """Median wall time and median process CPU time (all threads) of one call, in ms.
+
+    On a shared machine the wall time includes waiting for a core; the CPU time does not, so it shows
+    what the call costs (wall time on an idle machine lies between CPU time / threads and CPU time).
+    """
+    for _ in range(warmup):
+        fn()
+    wall, cpu = [], []
+    for _ in range(iters):
+        w0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append((time.perf_counter() - w0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return statistics.median(wall), statistics.median(cpu)
+
+
+def rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def bench(preset: str, iters: int, threads: int) -> None:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    logging.basicConfig(level=logging.ERROR)
+    model = build_model(get_preset(preset)).eval()
+    cfg = model.config
+    template = torch.rand(1, 3, cfg.template_size, cfg.template_size) * 0.3
+    search = torch.rand(1, 3, cfg.search_size, cfg.search_size) * 0.3
+    rss_built = rss_mb()
+    n_z = cfg.num_template_tokens
+    with torch.inference_mode():
+        text = model.encode_prompt("a white car driving on the road at night")
+        norm = lambda x: (x - model.pixel_mean) / model.pixel_std  # noqa: E731
+        tokens = model.backbone(norm(template), norm(search))
+        fused = model.cmm(tokens[:, n_z:], tokens[:, :n_z], text)
+        s = cfg.feat_size
+        feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(1, -1, s, s).contiguous()
+
+        def head() -> object:
+            score, size, offset = model.head(feat)
+            return model.head.cal_bbox(score, size, offset)
+
+        slow = max(1, iters // 10)
+        rows = {
+            "language prompt (once per prompt)": median_ms(lambda: model.encode_prompt("a white car"), slow),
+            f"MLLE template {cfg.template_size}x{cfg.template_size} (once)": median_ms(
+                lambda: model.enhance(template), slow),
+            f"MLLE search {cfg.search_size}x{cfg.search_size}": median_ms(lambda: model.enhance(search), slow),
+            "visual encoder (Vim, 320 tokens)": median_ms(lambda: model.backbone(norm(template), norm(search)), iters),
+            "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
+            "head + decode": median_ms(head, iters),
+            "forward (tracking, no enhancement)": median_ms(lambda: model(template, search, text), iters),
+            "enhance(search) + forward": median_ms(lambda: model(template, model.enhance(search), text), slow),
+        }
+    scan = "compiled CPU kernel" if fast_scan_available() else "REFERENCE (slow) scan"
+    load = os.getloadavg()[0]
+    print(f"\n== preset {preset}: {threads} threads, torch {torch.__version__}, scan: {scan}, "
+          f"load average {load:.1f} on {os.cpu_count()} CPUs")
+    print(f"{'':<42} {'wall ms':>9} {'cpu ms':>9}")
+    for name, (wall, cpu) in rows.items():
+        print(f"{name:<42} {wall:9.2f} {cpu:9.2f}")
+    fwd = rows["forward (tracking, no enhancement)"][0]
+    enh = rows["enhance(search) + forward"][0]
+    print(f"{'frames/s (wall) without enhancement':<42} {1e3 / fwd:9.1f}")
+    print(f"{'frames/s (wall) with MLLE on every search':<42} {1e3 / enh:9.1f}")
+    print(f"{'RSS after build / peak':<42} {rss_built:6.0f} / {rss_mb():.0f} MB")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", choices=["tiny", "paper"], help="one preset, in this process")
+    parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    if args.preset:
+        bench(args.preset, args.iters, args.threads)
+        return 0
+    for preset, iters in (("tiny", args.iters), ("paper", max(3, args.iters // 5))):
+        cmd = [sys.executable, __file__, "--preset", preset, "--iters", str(iters), "--threads", str(args.threads)]
+        subprocess.run(cmd, check=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
