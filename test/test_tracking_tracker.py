@@ -233,3 +233,17 @@ def test_non_finite_network_output_counts_as_a_miss_at_the_previous_box(model, c
     assert [r.box for r in results] == [BOX, BOX, BOX]
     assert [r.state for r in results] == [TrackState.TRACKING, TrackState.LOST, TrackState.LOST]
     assert sum("non-finite" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_an_injected_model_stays_trainable(checkpoint):
+    """Training validates through the Tracker mid-training: tracking must not turn parameters into
+    inference tensors."""
+    model = load_checkpoint(checkpoint)
+    tracker = Tracker(TrackerConfig(device="cpu", enhance_mode="never"), model=model)
+    tracker.initialize(scene(120), BOX, prompt="boat")
+    tracker.update(scene(120, 2))
+    tracker.reconfigure(tracker.config.replace(device="cpu", score_threshold=0.5))
+    model.train()
+    out = model(torch.rand(1, 3, 128, 128), torch.rand(1, 3, 256, 256))
+    out["score_map"].mean().backward()
+    assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in model.parameters())

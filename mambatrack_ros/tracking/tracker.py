@@ -303,8 +303,8 @@ class Tracker:
         A new checkpoint, preset or device loads or moves the network, then rebuilds the template tensors
         and the language feature for it. A checkpoint that fails to load changes nothing.
         """
-        with self._lock, torch.inference_mode():
-            old = self._config
+        with self._lock:  # loading and moving stay outside inference mode: a model injected for training
+            old = self._config  # must keep ordinary (trainable) parameters
             device = resolve_device(config.device)
             if (config.checkpoint, config.preset) != (old.checkpoint, old.preset):
                 model = self._load(config, device)
@@ -316,7 +316,9 @@ class Tracker:
             self._config, self._device, self._model = config, device, model
             self._monitor.score_threshold = config.score_threshold
             self._monitor.lost_frames = config.lost_frames
-            if changed:
+            if not changed:
+                return
+            with torch.inference_mode():
                 self._windows = {}
                 self._text_feat = self._encode(self._prompt)
                 if self._template_crop is not None:  # the enhanced one follows on demand
