@@ -54,6 +54,9 @@ def test_evaluate_folder_reads_tab_results_and_names_missing(sequences: list[Seq
     _write(folder, "c", GT[:2])
     with pytest.raises(ValueError, match="2 boxes but the sequence has 4 frames"):
         evaluate_folder("SiamX", folder, sequences)
+    _write(folder, "c", np.vstack([GT, GT]))
+    with pytest.raises(ValueError, match="8 boxes but the sequence has 4 frames"):
+        evaluate_folder("SiamX", folder, sequences)
     assert evaluate_folder("SiamX", folder, sequences, max_frames=2).overall.num_frames == 6
 
 

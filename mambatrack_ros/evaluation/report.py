@@ -87,7 +87,7 @@ def evaluate_folder(tracker: str, folder: Path | str, sequences: list[Sequence],
             continue
         n = len(seq) if max_frames is None else min(len(seq), max_frames)
         boxes = read_boxes(path)
-        if len(boxes) < n:
+        if len(boxes) < n or (max_frames is None and len(boxes) != n):
             raise ValueError(f"{path}: {len(boxes)} boxes but the sequence has {n} frames")
         per_seq[seq.name] = ope_scores(boxes[:n], seq.gt[:n], invalid_gt=invalid_gt)
     if missing:
@@ -105,16 +105,14 @@ def _fmt(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{v:.3f}"
 
 
-def _row(name: str, s: OPEScores, fps: float | None = None) -> str:
+def _row(name: str, s: OPEScores, fps: float) -> str:
     cells = [name, _fmt(s.auc), _fmt(s.precision), _fmt(s.norm_precision), _fmt(s.norm_precision_at_020),
-             _fmt(s.success_50)]
-    if fps is not None:
-        cells.append("—" if not np.isfinite(fps) else f"{fps:.1f}")
+             _fmt(s.success_50), "—" if not np.isfinite(fps) else f"{fps:.1f}"]
     return "| " + " | ".join(cells) + " |"
 
 
-_HEADER = ("| Tracker | AUC | P@20px | NP (MMOT, mean 0–0.5) | NP@0.20 (pysot) | SR@0.5 |",
-           "|---|---|---|---|---|---|")
+_HEADER = ("| Tracker | AUC | P@20px | NP (MMOT, mean 0–0.5) | NP@0.20 (pysot) | SR@0.5 | FPS |",
+           "|---|---|---|---|---|---|---|")
 
 
 def markdown_report(title: str, evaluations: list[TrackerEvaluation], per_sequence: bool = True) -> str:
@@ -125,7 +123,7 @@ def markdown_report(title: str, evaluations: list[TrackerEvaluation], per_sequen
     lines = [f"## {title}", "", f"{n_seq} sequences, {n_fr} scored frames. OPE, first frame set to the ground "
              "truth; AUC = mean success over IoU thresholds 0, 0.05, …, 1 (strict >); P = centre error ≤ 20 px; "
              "NP in both published conventions.", "",
-             _HEADER[0] + " FPS |", _HEADER[1] + "---|"]
+             *_HEADER]
     lines += [_row(e.tracker, e.overall, e.fps) for e in ranked]
     atts = [a for a in (ranked[0].attributes if ranked else {})]
     if atts:
