@@ -51,8 +51,7 @@ class LanguageEncoder(nn.Module):
         self.cls_token = nn.Parameter(torch.zeros(1, 1, config.lm_d_model))
         nn.init.normal_(self.cls_token, std=0.02)
         self.proj = nn.Linear(config.lm_d_model, config.embed_dim)
-        self.frozen = config.freeze_language
-        if self.frozen:
+        if config.freeze_language:  # the paper freezes mamba-130m; [CLS] and proj still learn
             self.lm.requires_grad_(False)
 
     def forward(self, token_ids: Tensor, lengths: Optional[Tensor] = None) -> Tensor:

@@ -89,7 +89,7 @@ class MambaTrack(nn.Module):
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
-        score, size, offset = self.head(feat.to(self.head.ctr[0][0].weight.dtype))
+        score, size, offset = self.head(feat)
         return {"score_map": score, "size_map": size, "offset_map": offset,
                 "pred_boxes": self.head.cal_bbox(score, size, offset)}
 
