@@ -285,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=7, help="which synthetic flight (default 7)")
     p.add_argument("--frames", type=int, default=100)
     p.add_argument("--fps", type=float, default=10.0, help="camera rate of the flight (default 10)")
+    p.add_argument("--target", choices=("vehicle", "person", "random"), default="vehicle")
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: real time)")
@@ -305,7 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     try:
-        config = NightFlightConfig(width=args.width, height=args.height, num_frames=args.frames, fps=args.fps)
+        config = NightFlightConfig(width=args.width, height=args.height, num_frames=args.frames, fps=args.fps,
+                                   target=args.target)
         bag, reused = demo_bag(out / f"night_flight_seed{args.seed}", config, args.seed)
         print(f"{'reusing' if reused else 'generated'} the demo bag {bag}", flush=True)
         checkpoint, trained = demo_checkpoint(args.checkpoint, out)
