@@ -117,3 +117,17 @@ def test_convert_synthetic_and_video(tmp_path, capsys):
 
     assert convert_main([str(video), "-o", str(tmp_path / "w")]) == 1
     assert "--roi" in capsys.readouterr().err
+
+
+def test_convert_darkens_a_real_sequence(shared_data, tmp_path):
+    folder = shared_data / "tracking" / "otb_Crossing"
+    if not folder.is_dir():
+        pytest.skip(f"{folder} not present")
+    convert_main([str(folder), "--max-frames", "2", "-o", str(tmp_path / "day")])
+    convert_main([str(folder), "--max-frames", "2", "--darken", "3", "-o", str(tmp_path / "night")])
+    means = []
+    for name in ("day", "night"):
+        with BagReader(tmp_path / name) as r:
+            assert r.counts[T.IMAGE] == 2 and r.counts[T.GROUNDTRUTH] == 2
+            means.append(np.mean([frame_of(r.decode(m)).mean() for m in r.messages([T.IMAGE])]))
+    assert means[1] < 0.6 * means[0]

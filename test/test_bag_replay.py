@@ -13,7 +13,7 @@ from mambatrack_ros.bag.replay import replay
 from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
 from mambatrack_ros.tracking.tracker import TrackerConfig
-from msg_adapters import make_string, stamp_ns
+from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
 from ros_helpers import random_checkpoint
 
@@ -101,3 +101,12 @@ def test_real_sequence_converts_replays_and_scores(config, shared_data, tmp_path
     assert summary.frames == 4 and summary.scores is not None and summary.scores.num_frames == 4
     assert np.allclose(list(summary.groundtruth.values()), gt)
     assert summary.boxes[min(summary.boxes)] == tuple(float(v) for v in gt[0])
+
+
+def test_roi_recorded_with_its_image_applies_to_that_image(config, tmp_path):
+    with BagWriter(tmp_path / "same") as w:  # the ROI is written after the image, at the same record time
+        header = make_header(5_000_000_000, "camera")
+        w.write(T.IMAGE, 5_000_000_000, rgb_to_image(FLIGHT.frames[0], header))
+        w.write(T.ROI, 5_000_000_000, box_to_roi((50, 30, 20, 20)))
+    summary = replay(tmp_path / "same", None, config, progress=False)
+    assert summary.boxes == {5_000_000_000: (50.0, 30.0, 20.0, 20.0)}

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from itertools import groupby
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,7 @@ class ReplaySummary:
     lost: int = 0
     enhanced: int = 0
     rejected: int = 0
+    duplicate_stamps: int = 0
     seconds: float = 0.0
     frame_ms: list[float] = field(default_factory=list, repr=False)
     boxes: dict[int, Box | None] = field(default_factory=dict, repr=False)
@@ -145,6 +147,8 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
         if roi is None and r_topic is None and g_topic is None:
             raise BagError(f"bag {reader.path} has no initial box: no {T.ROI} (RegionOfInterest) and no "
                            f"{T.GROUNDTRUTH} topic; give one with --roi x,y,w,h")
+        if output is not None and Path(output).exists():
+            raise BagError(f"output bag {output} already exists; choose another with -o or remove it")
         pipeline = TrackingPipeline(tracker_config, initial_box=roi, prompt=prompt or "")
         summary = ReplaySummary(str(reader.path), None if output is None else str(output), img_topic,
                                 prompt or "")
@@ -163,21 +167,27 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
                         continue
                     writer.add_topic(topic, reader.topics[topic], like=reader.connection(topic))
             copied = list(reader.topics) if writer is not None else wanted
-            for msg in reader.messages(copied):
-                if writer is not None and msg.topic in writer.topics:
-                    writer.write_raw(msg.topic, msg.stamp_ns, msg.raw)
-                if msg.topic == p_topic:
-                    _apply_prompt(pipeline, string_text(reader.decode(msg)), summary)
-                elif msg.topic == r_topic:
-                    _apply_roi(pipeline, reader.decode(msg))
-                elif msg.topic == img_topic:
-                    if max_frames is not None and summary.frames >= max_frames:
-                        break
-                    image = reader.decode(msg)
-                    if not started:  # no ROI given: start from the first frame that has ground truth
-                        started = _start_from_groundtruth(pipeline, summary.groundtruth, image)
-                    _process(pipeline, image, msg.stamp_ns, writer, summary, want_enhanced, want_debug, on_frame)
-                    bar.update()
+            # Messages recorded at the same instant: commands (prompt, ROI) before the image they belong to.
+            for _, same_time in groupby(reader.messages(copied), key=lambda m: m.stamp_ns):
+                batch = list(same_time)
+                if writer is not None:
+                    for msg in batch:
+                        if msg.topic in writer.topics:
+                            writer.write_raw(msg.topic, msg.stamp_ns, msg.raw)
+                for msg in sorted(batch, key=lambda m: m.topic == img_topic):
+                    if msg.topic == p_topic:
+                        _apply_prompt(pipeline, string_text(reader.decode(msg)), summary)
+                    elif msg.topic == r_topic:
+                        _apply_roi(pipeline, reader.decode(msg))
+                    elif msg.topic == img_topic and (max_frames is None or summary.frames < max_frames):
+                        image = reader.decode(msg)
+                        if not started:  # no ROI given: start from the first frame that has ground truth
+                            started = _start_from_groundtruth(pipeline, summary.groundtruth, image)
+                        _process(pipeline, image, msg.stamp_ns, writer, summary, want_enhanced, want_debug,
+                                 on_frame)
+                        bar.update()
+                if max_frames is not None and summary.frames >= max_frames:
+                    break
         finally:
             bar.close()
             if writer is not None:
@@ -233,6 +243,11 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
     summary.frames += 1
     summary.frame_ms.append(sum(out.timings_ms.values()))
     tracks = detections_to_tracks(out.detections)
+    if stamp in summary.boxes:
+        summary.duplicate_stamps += 1
+        if summary.duplicate_stamps == 1:
+            log.warning("two images carry the header stamp %d ns: scores match boxes to ground truth by stamp, "
+                        "so they will be wrong for this bag", stamp)
     summary.boxes[stamp] = tracks[0].box if tracks else None
     result = out.result
     if result is not None:
