@@ -213,12 +213,13 @@ class BiMambaMixer(MambaMixer):
 
     def forward(self, hidden: Tensor) -> Tensor:
         x, z = self.in_proj(hidden).transpose(1, 2).chunk(2, dim=1)
-        y = conv_and_scan(torch.cat([x, x.flip(-1)], 1), torch.cat([z, z.flip(-1)], 1), self._branches(),
-                          self.d_conv)
-        y = y[:, : self.d_inner] + y[:, self.d_inner:].flip(-1)
+        y = conv_and_scan(torch.cat([x, x.flip(-1)], 1), None, self._branches(), self.d_conv)
+        # Both directions are gated by SiLU(z) at the same position, so gating the combined output once
+        # equals Vim's per-direction gate (with the backward z flipped), for half the gate work.
+        y = (y[:, : self.d_inner] + y[:, self.d_inner:].flip(-1)) * F.silu(z.float())
         if self.divide_out:
             y = y / 2
-        return self.out_proj(y.transpose(1, 2))
+        return self.out_proj(y.transpose(1, 2).to(hidden.dtype))
 
 
 class Block(nn.Module):
