@@ -1,0 +1,192 @@
+"""`mambatrack-train`: stage 1 (`enhancer`), stage 2 (`tracker`), `export` of a release checkpoint.
+
+Multi-GPU / multi-node: start the same command with `torchrun --nproc_per_node N ...`; on CPU, DDP runs
+over gloo. `--resume auto` continues from `<out>/last.pt` when it exists.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mambatrack_ros.model.mambatrack import build_model
+from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.tracking.tracker import TrackerConfig
+from mambatrack_ros.training import data_spec
+from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
+    enhance_uint8, held_out_pairs, image_scores
+from mambatrack_ros.training.runtime import Dist, Stage, TrainConfig, run
+from mambatrack_ros.training.sampling import PairConfig, PairDataset
+from mambatrack_ros.training.synthetic_cache import load_cache
+from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2
+
+log = logging.getLogger("mambatrack_ros.training")
+
+
+def _common(p: argparse.ArgumentParser, stage: str) -> None:
+    d = TrainConfig()
+    p.add_argument("--preset", default=d.preset, help="model preset (tiny, paper)")
+    p.add_argument("--out", default=f"runs/{stage}", help="run folder: checkpoints, history.json, curves.png")
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch (split over DDP ranks)")
+    p.add_argument("--lr", type=float, default=d.lr if stage == "tracker" else 2e-4)
+    p.add_argument("--backbone-lr-mult", type=float, default=d.backbone_lr_mult,
+                   help="backbone lr factor (0.1 = the paper's, for a pretrained Vim; 1.0 from scratch)")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--grad-clip", type=float, default=d.grad_clip if stage == "tracker" else 1.0)
+    p.add_argument("--lr-drop-at", type=float, default=d.lr_drop_at, help="fraction of steps where lr x0.1")
+    p.add_argument("--no-amp", action="store_true", help="disable mixed precision on GPU")
+    p.add_argument("--workers", type=int, default=d.workers, help="data loader processes")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads per process (0: default)")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--log-every", type=int, default=d.log_every)
+    p.add_argument("--ckpt-every-s", type=float, default=d.ckpt_every_s, help="seconds between last.pt saves")
+    p.add_argument("--val-every", type=int, default=d.val_every, help="steps between validations (0: at end)")
+    p.add_argument("--init", default="", help="start from this checkpoint's weights (e.g. the stage-1 output)")
+    p.add_argument("--resume", default="", help="checkpoint to continue, or 'auto' for <out>/last.pt if present")
+    p.add_argument("--data", action="append", default=[], metavar="KIND[=PATH][:WEIGHT]",
+                   help=f"training data, repeatable; kinds: "
+                        f"{', '.join(data_spec.TRACKER_KINDS if stage == 'tracker' else data_spec.ENHANCER_KINDS)}")
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mambatrack-train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    enh = sub.add_parser("enhancer", help="stage 1: the low-light enhancer (L1 on low/normal pairs)")
+    _common(enh, "enhancer")
+    enh.add_argument("--crop", type=int, default=128, help="training crop side")
+    enh.add_argument("--val-pairs", type=int, default=48, help="held-out pairs scored by PSNR / SSIM")
+    trk = sub.add_parser("tracker", help="stage 2: the tracker (L1 5, GIoU 2, focal 1.5)")
+    _common(trk, "tracker")
+    trk.add_argument("--dark-prob", type=float, default=0.5, help="share of daylight pairs darkened")
+    trk.add_argument("--enhance-prob", type=float, default=0.0,
+                     help="share of night pairs passed through the frozen enhancer")
+    trk.add_argument("--val", action="append", default=[], metavar="PATH",
+                     help="sequences to score OPE AUC on during training (synthetic cache or sequence folders)")
+    trk.add_argument("--val-frames", type=int, default=0, help="score only the first N frames (0: all)")
+    trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences (0: all)")
+    trk.add_argument("--val-enhance", default="never", choices=("auto", "always", "never"),
+                     help="the tracker's enhance_mode during validation")
+    exp = sub.add_parser("export", help="strip the training state: a release checkpoint for weights/")
+    exp.add_argument("checkpoint")
+    exp.add_argument("output")
+    exp.add_argument("--preset", default="", help="refuse a checkpoint of another preset")
+    exp.add_argument("--card", default="", help="JSON file of facts (data, steps, metrics) stored as 'card'")
+    return ap
+
+
+def _config(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(stage=args.command, preset=args.preset, out=args.out, steps=args.steps,
+                       batch_size=args.batch_size, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult, weight_decay=args.weight_decay,
+                       grad_clip=args.grad_clip, lr_drop_at=args.lr_drop_at, amp=not args.no_amp,
+                       workers=args.workers, seed=args.seed, threads=args.threads, log_every=args.log_every,
+                       ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,
+                       dark_prob=getattr(args, "dark_prob", 0.0), enhance_prob=getattr(args, "enhance_prob", 0.0),
+                       val_every=args.val_every)
+
+
+def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
+    if resumed is not None:
+        return resumed
+    if cfg.init:
+        return load_checkpoint(cfg.init, device=str(device), expect_preset=cfg.preset)
+    return build_model(get_preset(cfg.preset))
+
+
+def _resume_path(args: argparse.Namespace) -> str:
+    if args.resume == "auto":
+        last = Path(args.out) / "last.pt"
+        return str(last) if last.is_file() else ""
+    return args.resume
+
+
+def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
+    specs = [data_spec.parse_spec(s, data_spec.ENHANCER_KINDS) for s in cfg.data]
+    if not specs:
+        raise SystemExit("mambatrack-train enhancer: give at least one --data day=PATH or --data lol=PATH")
+    train, val = EnhancerData([], []), EnhancerData([], [])
+    for spec in specs:
+        if spec.kind == "day":
+            t, v = data_spec.split_day_frames(spec)
+            train.day.extend(t)
+            val.day.extend(v)
+        else:
+            t, v = data_spec.split_lol(spec)
+            train.captured.extend(t)
+            val.captured.extend(v)
+    pairs = held_out_pairs(val, args.val_pairs) if (val.day or val.captured) else []
+
+    def build(resumed: nn.Module | None, d: Dist) -> Stage:
+        model = _initial_model(cfg, resumed, d.device)
+        model.requires_grad_(False)
+        model.mlle.requires_grad_(True)
+        validate = (lambda m: image_scores(pairs, lambda ims: enhance_uint8(m, ims, d.device))) if pairs else None
+        return Stage(model, EnhancerObjective(model), EnhancerPairs(train, size=args.crop, seed=cfg.seed),
+                     validate, "psnr_enhancer")
+    return build
+
+
+def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
+    from mambatrack_ros.training.validation import load_val_clips, validate_tracker
+
+    specs = [data_spec.parse_spec(s, data_spec.TRACKER_KINDS) for s in cfg.data]
+    if not specs:
+        raise SystemExit("mambatrack-train tracker: give at least one --data KIND[=PATH][:WEIGHT]")
+    sources = [(data_spec.build_tracker_source(s, load_cache), s.weight) for s in specs]
+    val_clips = [c for path in args.val for c in load_val_clips(path)]
+    val_clips = val_clips[:args.val_seqs] if args.val_seqs else val_clips
+    val_cfg = TrackerConfig(enhance_mode=args.val_enhance)
+    pair_cfg = PairConfig(dark_prob=cfg.dark_prob)
+
+    def build(resumed: nn.Module | None, d: Dist) -> Stage:
+        model = _initial_model(cfg, resumed, d.device)
+        model.requires_grad_(True)
+        freeze_for_stage2(model)
+        validate = (lambda m: validate_tracker(m, val_clips, args.val_frames, val_cfg)) if val_clips else None
+        return Stage(model, TrackerObjective(model, cfg.enhance_prob),
+                     PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed), validate, "auc")
+    return build
+
+
+def export(args: argparse.Namespace) -> Path:
+    """Model weights + config + preset + version (+ a card), without optimiser state: small and final."""
+    model = load_checkpoint(args.checkpoint, device="cpu", expect_preset=args.preset or None)
+    raw = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    training = raw.get("training", {})
+    extra = {"trained": {"step": training.get("step"), "config": training.get("config"),
+                         "history_tail": (training.get("history", {}).get("val") or [])[-3:]}}
+    if args.card:
+        extra["card"] = json.loads(Path(args.card).read_text())
+    out = Path(args.output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(out, model, extra=extra)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) from {args.checkpoint}")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args = parser().parse_args(argv)
+    try:
+        if args.command == "export":
+            export(args)
+            return 0
+        cfg = _config(args)
+        build = enhancer_stage(args, cfg) if args.command == "enhancer" else tracker_stage(args, cfg)
+        final = run(cfg, build, resume=_resume_path(args))
+    except (CheckpointError, ValueError, FileNotFoundError) as exc:
+        print(f"mambatrack-train: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"done: {final}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

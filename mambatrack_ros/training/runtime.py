@@ -1,0 +1,269 @@
+"""What both stages share: devices and DDP, the optimiser and schedule, AMP, checkpoints and resume, logs.
+
+One loop serves stage 1 (enhancer) and stage 2 (tracker); a stage only says how a batch becomes a loss.
+Resume restores model, optimiser, LR schedule, AMP scaler, step and history from one file, so a killed
+run continues at the same step as if it had never stopped.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from mambatrack_ros import __version__
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from mambatrack_ros.training.plot import plot_curves
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; stored in each checkpoint so a resumed run is the same run."""
+
+    stage: str = "tracker"
+    preset: str = "tiny"
+    out: str = "runs/tracker"
+    steps: int = 1000
+    batch_size: int = 16
+    lr: float = 4e-4
+    backbone_lr_mult: float = 0.1  # the paper's, for a pretrained Vim; use 1.0 when training from scratch
+    weight_decay: float = 1e-4
+    grad_clip: float = 0.1
+    lr_drop_at: float = 0.8  # step decay (OSTrack: epoch 40 of 50), as a fraction of `steps`
+    lr_drop_factor: float = 0.1
+    amp: bool = True  # CUDA only; ignored on CPU
+    workers: int = 0
+    seed: int = 0
+    threads: int = 0  # torch CPU threads per process; 0 = leave torch's default
+    log_every: int = 10
+    ckpt_every_s: float = 300.0
+    data: list[str] = field(default_factory=lambda: ["synthetic:1"])
+    init: str = ""  # checkpoint to start from (weights only; e.g. the stage-1 enhancer)
+    dark_prob: float = 0.5
+    enhance_prob: float = 0.0  # stage 2: share of night crops passed through the frozen enhancer
+    val_every: int = 0  # steps between validations (0: only at the end)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed() -> Dist:
+    """Single process, or DDP when started by `torchrun` (NCCL on GPUs, gloo on CPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return Dist(rank=int(os.environ.get("RANK", "0")), world=world, local_rank=local, device=device)
+
+
+def teardown_distributed() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
+    """AdamW groups: backbone at `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D
+    (Mamba's convention); frozen parameters left out."""
+    groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        no_decay = p.ndim <= 1 or name.endswith(("A_log", ".D", "A_b_log", ".D_b")) or "pos_embed" in name
+        groups.setdefault(("backbone" in name, no_decay), []).append(p)
+    return [{"params": ps, "lr": cfg.lr * (cfg.backbone_lr_mult if bb else 1.0),
+             "weight_decay": 0.0 if nd else cfg.weight_decay, "name": f"{'backbone' if bb else 'rest'}"
+             f"{'/no_decay' if nd else ''}"} for (bb, nd), ps in sorted(groups.items())]
+
+
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.StepLR:
+    drop = max(1, int(round(cfg.steps * cfg.lr_drop_at)))
+    return torch.optim.lr_scheduler.StepLR(opt, step_size=drop, gamma=cfg.lr_drop_factor)
+
+
+class StepSampler(Sampler[int]):
+    """Pair indices for steps `start..steps` of this rank: step s, rank r, slot j -> (s * world + r) * n + j.
+
+    Every pair of the run has its own index, so ranks never share a pair and a resumed run picks up at the
+    very pair the interrupted one would have drawn next, without replaying the data before it.
+    """
+
+    def __init__(self, start: int, steps: int, per_rank: int, rank: int, world: int):
+        self.start, self.steps, self.n, self.rank, self.world = start, steps, per_rank, rank, world
+
+    def __iter__(self) -> Iterator[int]:
+        for s in range(self.start, self.steps):
+            base = (s * self.world + self.rank) * self.n
+            yield from range(base, base + self.n)
+
+    def __len__(self) -> int:
+        return max(0, self.steps - self.start) * self.n
+
+
+@dataclass
+class Stage:
+    """How a stage turns a batch into a loss. `module` is what DDP wraps (its forward returns
+    `(loss, stats)`); `model` is the MambaTrack whose weights are saved."""
+
+    model: nn.Module
+    module: nn.Module
+    dataset: Dataset
+    validate: Callable[[nn.Module], dict[str, float]] | None = None
+    select_metric: str = ""  # higher is better; the best checkpoint is kept as best.pt
+
+
+def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[nn.Module, dict]:
+    """Model and training state of a checkpoint; a checkpoint of another preset or stage is refused."""
+    model = load_checkpoint(path, device=device, expect_preset=cfg.preset)
+    state = read_checkpoint(path, expect_preset=cfg.preset).get("training")
+    if not state:
+        raise CheckpointError(f"{path}: has model weights but no training state; pass it as --init, not --resume")
+    if state["config"]["stage"] != cfg.stage:
+        raise CheckpointError(f"{path}: is a {state['config']['stage']!r} stage checkpoint; this run is "
+                              f"stage {cfg.stage!r}")
+    return model, state
+
+
+def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage], resume: str = "") -> Path:
+    """Train until `cfg.steps`; returns the path of the final checkpoint (`last.pt` under `cfg.out`)."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    d = setup_distributed()
+    log.info("%s stage: rank %d of world %d on %s", cfg.stage, d.rank, d.world, d.device)
+    out = Path(cfg.out)
+    if d.main:
+        out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed + d.rank)
+    state: dict = {}
+    resumed = None
+    if resume:
+        resumed, state = load_training_state(Path(resume), cfg, d.device)
+        log.info("resuming %s at step %d", resume, state["step"])
+    stage = build_stage(resumed, d)
+    stage.model.to(d.device)
+    module = stage.module
+    if d.world > 1:
+        module = DistributedDataParallel(module, device_ids=[d.device.index] if d.device.type == "cuda" else None)
+    opt = torch.optim.AdamW(param_groups(stage.module, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = make_scheduler(opt, cfg)
+    use_amp = cfg.amp and d.device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
+    step, history = 0, {"train": [], "val": []}
+    best = -math.inf
+    if state:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        step, history, best = state["step"], state["history"], state.get("best", -math.inf)
+    per_rank = max(1, cfg.batch_size // d.world)
+    loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(step, cfg.steps, per_rank, d.rank,
+                        d.world), num_workers=cfg.workers)
+    batches = iter(loader)
+
+    def save(name: str) -> Path:
+        path = out / name
+        if d.main:
+            save_checkpoint(path, stage.model, extra={"training": {
+                "config": cfg.to_dict(), "step": step, "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(), "scaler": scaler.state_dict(), "history": history,
+                "best": best, "version": __version__}})
+        return path
+
+    def validate() -> None:
+        nonlocal best
+        if stage.validate is None or not d.main:
+            return
+        stage.model.eval()
+        with torch.no_grad():
+            scores = stage.validate(stage.model)
+        stage.model.train()
+        history["val"].append({"step": step, **scores})
+        log.info("step %d validation %s", step, json.dumps({k: round(v, 4) for k, v in scores.items()}))
+        metric = scores.get(stage.select_metric, -math.inf)
+        if metric > best:
+            best = metric
+            save("best.pt")
+
+    stage.model.train()
+    t_start, t_ckpt, t_log = time.monotonic(), time.monotonic(), time.monotonic()
+    window: dict[str, float] = {}
+    while step < cfg.steps:
+        batch = next(batches)
+        with torch.autocast(device_type=d.device.type, dtype=torch.float16, enabled=use_amp):
+            loss, stats = module(batch)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.unscale_(opt)
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(stage.module.parameters(), cfg.grad_clip))
+        scaler.step(opt)
+        scaler.update()
+        sched.step()
+        step += 1
+        stats = {**stats, "grad_norm": grad_norm}
+        for k, v in stats.items():
+            window[k] = window.get(k, 0.0) + float(v)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
+            mean = {k: v / n for k, v in window.items()}
+            history["train"].append({"step": step, **mean})
+            window = {}
+            now = time.monotonic()
+            if d.main:
+                rate = n * cfg.batch_size / max(now - t_log, 1e-9)
+                eta = (cfg.steps - step) * (now - t_start) / max(step - (state.get("step", 0)), 1)
+                print(f"[{cfg.stage}] step {step}/{cfg.steps} " + " ".join(f"{k} {v:.4f}" for k, v in mean.items())
+                      + f" lr {sched.get_last_lr()[0]:.2e} {rate:.1f} pairs/s eta {eta / 60:.1f} min", flush=True)
+            t_log = now
+        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+            validate()
+        if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
+            save("last.pt")
+            t_ckpt = time.monotonic()
+    validate()
+    final = save("last.pt")
+    if d.main:
+        write_curves(history, out, cfg.stage)
+    if d.world > 1:
+        dist.barrier()
+    teardown_distributed()
+    return final
+
+
+def write_curves(history: dict, out: Path, stage: str) -> Path:
+    """`curves.png` (training losses) and `history.json` next to the checkpoints."""
+    (out / "history.json").write_text(json.dumps(history, indent=1))
+    keys = [k for k in (history["train"][0] if history["train"] else {}) if k not in ("step", "grad_norm")]
+    series = {k: [(r["step"], r[k]) for r in history["train"]] for k in keys}
+    for row in history["val"]:
+        for k, v in row.items():
+            if k != "step":
+                series.setdefault(f"val {k}", []).append((row["step"], v))
+    return plot_curves(series, out / "curves.png", title=f"mambatrack-train {stage}")

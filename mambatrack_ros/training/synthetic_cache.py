@@ -1,0 +1,53 @@
+"""Generated night flights rendered once to disk and memory-mapped, so training pays a crop, not a render.
+
+Rendering a 640x360 frame costs ~30 ms; reading one from a memory-mapped `.npy` costs well under 1 ms. A
+folder holds `<seed>.npy` (frames, [N, H, W, 3] uint8 RGB) and `<seed>.json` (boxes, visibility, prompt).
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
+from mambatrack_ros.training.sources import Clip
+
+log = logging.getLogger(__name__)
+
+MIN_VISIBILITY = 0.5  # frames where the canopy hides more of the target are never a template or search
+
+
+def render_cache(folder: str | Path, seeds: list[int], config: NightFlightConfig | None = None) -> Path:
+    """Render the flights of `seeds` that the folder does not hold yet."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for seed in seeds:
+        meta = folder / f"{seed}.json"
+        if meta.is_file():
+            continue
+        seq = generate_sequence(config, seed)
+        np.save(folder / f"{seed}.npy", seq.frames)
+        meta.write_text(json.dumps({"name": seq.name, "boxes": seq.boxes.tolist(),
+                                    "visibility": seq.visibility.tolist(), "prompt": seq.prompt,
+                                    "attributes": list(seq.attributes), "seed": seed}))
+        log.info("rendered %s (%d frames)", seq.name, len(seq))
+    return folder
+
+
+def load_cache(folder: str | Path, hide_occluded: bool = True) -> list[Clip]:
+    """The cached flights as clips. For training (`hide_occluded`), boxes of mostly hidden frames are
+    zeroed so they are never sampled; for scoring, the true boxes stay (as in the demo bag's ground truth)."""
+    folder = Path(folder)
+    clips = []
+    for meta_path in sorted(folder.glob("*.json"), key=lambda p: int(p.stem)):
+        meta = json.loads(meta_path.read_text())
+        frames = np.load(folder / f"{meta_path.stem}.npy", mmap_mode="r")
+        boxes = np.asarray(meta["boxes"], dtype=np.float64)
+        if hide_occluded:
+            boxes[np.asarray(meta["visibility"]) < MIN_VISIBILITY] = 0.0
+        clips.append(Clip(meta["name"], frames, boxes, meta["prompt"], daylight=False))
+    if not clips:
+        raise FileNotFoundError(f"{folder}: no cached synthetic flights (<seed>.json + <seed>.npy)")
+    return clips

@@ -1,0 +1,63 @@
+"""Stage 2: the tracker, on template/search pairs, with the paper's losses (L1 5, GIoU 2, focal 1.5).
+
+The enhancer stays frozen here (it is trained in stage 1). With `enhance_prob` > 0, pairs whose search crop
+the runtime would enhance (`enhance_mode=auto`: brightness below the tracker's threshold) go through it
+with that probability, so the tracker learns the enhanced look the node feeds it as well as the raw one.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mambatrack_ros.model.losses import generate_heatmap, tracking_loss
+from mambatrack_ros.model.mambatrack import MambaTrack
+from mambatrack_ros.tracking.tracker import TrackerConfig
+
+
+def xywh_to_cxcywh(box: torch.Tensor) -> torch.Tensor:
+    return torch.cat([box[:, :2] + box[:, 2:] / 2, box[:, 2:]], dim=1)
+
+
+def freeze_for_stage2(model: MambaTrack) -> None:
+    """Enhancer always frozen; the language encoder too when the preset says so (the paper's setting)."""
+    model.mlle.requires_grad_(False)
+    if model.config.freeze_language:
+        model.language.requires_grad_(False)
+
+
+class TrackerObjective(nn.Module):
+    """Batch -> (loss, stats). Prompts are encoded inside forward, so DDP sees the language branch's use."""
+
+    def __init__(self, model: MambaTrack, enhance_prob: float = 0.0,
+                 enhance_threshold: float = TrackerConfig().enhance_threshold):
+        super().__init__()
+        self.model, self.enhance_prob, self.enhance_threshold = model, enhance_prob, enhance_threshold
+
+    def text_features(self, prompts: list[str], device: torch.device) -> torch.Tensor:
+        """One batched encoding of the distinct prompts, gathered back to batch order."""
+        distinct = sorted(set(prompts))
+        feats = self.model.encode_text(*self.model.tokenize(distinct, device))
+        return feats[torch.tensor([distinct.index(p) for p in prompts], device=device)]
+
+    def maybe_enhance(self, images: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
+        if not pick.any():
+            return images
+        with torch.no_grad():
+            out = images.clone()
+            out[pick] = self.model.enhance(images[pick]).clamp(0, 1)
+        return out
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
+        device = next(self.model.parameters()).device
+        template, search = batch["template"].to(device), batch["search"].to(device)
+        if self.enhance_prob > 0:
+            dark = batch["brightness"].to(device) < self.enhance_threshold
+            pick = dark & (torch.rand(len(search), device=device) < self.enhance_prob)
+            template, search = self.maybe_enhance(template, pick), self.maybe_enhance(search, pick)
+        text = self.text_features(list(batch["prompt"]), device)
+        out = self.model(template, search, text)
+        box = batch["box"].to(device)
+        cfg = self.model.config
+        heatmap = generate_heatmap(box, cfg.search_size, cfg.stride)
+        loss, stats = tracking_loss(out, xywh_to_cxcywh(box), heatmap)
+        return loss, {k: float(v) for k, v in stats.items()}

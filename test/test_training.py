@@ -1,0 +1,178 @@
+"""Training pipeline: pair geometry, loss goes down, checkpoints, resume, wrong checkpoints, DDP on gloo.
+
+Everything runs on tiny generated data (a bright box moving over a dark textured background) and a
+shrunken model of the tiny preset's structure, so the whole file takes seconds of compute.
+"""
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
+from mambatrack_ros.model.mambatrack import build_model
+from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.training.runtime import Dist, Stage, TrainConfig, param_groups, run
+from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
+from mambatrack_ros.training.sources import Clip, ClipSource
+from mambatrack_ros.training.tracker_stage import TrackerObjective
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(embed_dim=32, depth=1, d_state=4, lm_d_model=32, lm_layers=1, lm_d_state=4, cmm_d_state=4,
+             head_channels=16, max_prompt_tokens=16)
+
+
+def small_model():
+    torch.manual_seed(0)
+    return build_model(get_preset("tiny").replace(**SMALL))
+
+
+def moving_box_clip(n: int = 8, size: tuple[int, int] = (160, 120), seed: int = 0) -> Clip:
+    rng = np.random.default_rng(seed)
+    w, h = size
+    background = cv2.GaussianBlur(rng.integers(0, 60, (h, w, 3), dtype=np.uint8), (5, 5), 0)
+    frames, boxes = [], []
+    for i in range(n):
+        x, y = 40 + 4 * i, 40 + 2 * i
+        img = background.copy()
+        cv2.rectangle(img, (x, y), (x + 23, y + 15), (230, 200, 90), -1)
+        frames.append(img)
+        boxes.append((x, y, 24, 16))
+    return Clip("moving_box", frames, np.asarray(boxes, dtype=float), "a yellow box")
+
+
+def pairs(n: int = 64, seed: int = 0) -> PairDataset:
+    source = ClipSource("box", [moving_box_clip()], max_gap=4)
+    return PairDataset([(source, 1.0)], PairConfig(dark_prob=0.5), length=n, seed=seed)
+
+
+def tracker_stage(model=None):
+    def build(resumed, d: Dist) -> Stage:
+        m = resumed if resumed is not None else small_model()
+        return Stage(m, TrackerObjective(m), pairs())
+    return build
+
+
+def test_pair_geometry_puts_the_box_on_the_target():
+    ds = pairs()
+    for i in range(6):
+        item = ds[i]
+        x, y, w, h = (item["box"].numpy() * 256).round().astype(int)
+        search = item["search"].permute(1, 2, 0).numpy()
+        inside = search[y + 2:y + h - 2, x + 2:x + w - 2].mean()
+        assert inside > search.mean() * 1.5, f"item {i}: box {x, y, w, h} is not on the bright target"
+        template = item["template"].permute(1, 2, 0).numpy()
+        assert template[56:72, 56:72].mean() > template.mean(), "template is not centred on the target"
+    again = ds[3]
+    assert torch.equal(again["search"], ds[3]["search"]), "an item must be a function of its index"
+
+
+def test_search_jitter_follows_ostrack_ranges():
+    rng = np.random.default_rng(0)
+    boxes = np.array([jitter_box((100, 100, 40, 40), rng, 0.25, 3.0) for _ in range(2000)])
+    log_scale = np.log(boxes[:, 2] / 40)
+    assert abs(log_scale.std() - 0.25) < 0.02
+    shift = boxes[:, 0] + boxes[:, 2] / 2 - 120
+    assert np.abs(shift).max() <= 1.5 * np.sqrt(boxes[:, 2] * boxes[:, 3]).max()
+
+
+def test_a_few_steps_lower_the_loss():
+    model = small_model()
+    objective = TrackerObjective(model)
+    batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    losses = []
+    for _ in range(6):
+        loss, _ = objective(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.8 * losses[0], f"loss did not go down: {losses}"
+
+
+def test_backbone_gets_the_lower_learning_rate():
+    cfg = TrainConfig(lr=1e-3, backbone_lr_mult=0.1)
+    groups = param_groups(small_model(), cfg)
+    lrs = {g["name"]: g["lr"] for g in groups}
+    assert lrs["backbone"] == pytest.approx(1e-4) and lrs["rest"] == pytest.approx(1e-3)
+    assert all(g["weight_decay"] == 0 for g in groups if g["name"].endswith("no_decay"))
+
+
+def _cfg(tmp_path: Path, steps: int, name: str = "run") -> TrainConfig:
+    return TrainConfig(out=str(tmp_path / name), steps=steps, batch_size=2, log_every=1, ckpt_every_s=1e9,
+                       threads=1)
+
+
+def test_checkpoint_round_trip_and_curves(tmp_path):
+    last = run(_cfg(tmp_path, 2), tracker_stage())
+    payload = read_checkpoint(last, expect_preset="tiny")
+    assert payload["training"]["step"] == 2 and payload["version"]
+    model = load_checkpoint(last, expect_preset="tiny")
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, payload["model"][k]), k
+    assert (tmp_path / "run" / "curves.png").stat().st_size > 1000
+    assert cv2.imread(str(tmp_path / "run" / "curves.png")) is not None
+
+
+def test_resume_continues_at_the_same_step_with_the_same_optimiser(tmp_path):
+    straight = read_checkpoint(run(_cfg(tmp_path, 3, "straight"), tracker_stage()))
+    first = run(_cfg(tmp_path, 2, "split"), tracker_stage())
+    at_two = read_checkpoint(first)["training"]
+    resumed = read_checkpoint(run(_cfg(tmp_path, 3, "split"), tracker_stage(), resume=str(first)))
+    assert at_two["step"] == 2 and resumed["training"]["step"] == 3
+    assert [r["step"] for r in resumed["training"]["history"]["train"]] == [1, 2, 3]
+    state_a, state_b = straight["training"]["optimizer"]["state"], resumed["training"]["optimizer"]["state"]
+    assert state_a.keys() == state_b.keys()
+    for k in state_a:
+        assert state_a[k]["step"] == state_b[k]["step"] == 3
+        torch.testing.assert_close(state_a[k]["exp_avg"], state_b[k]["exp_avg"])
+    for k, v in straight["model"].items():
+        torch.testing.assert_close(v, resumed["model"][k], msg=f"{k} differs after resume")
+
+
+def test_a_checkpoint_of_another_preset_or_stage_is_refused(tmp_path):
+    last = run(_cfg(tmp_path, 1), tracker_stage())
+    with pytest.raises(CheckpointError, match=r"preset 'tiny', expected 'paper'"):
+        run(TrainConfig(preset="paper", out=str(tmp_path / "p"), steps=2), tracker_stage(), resume=str(last))
+    with pytest.raises(CheckpointError, match=r"'tracker' stage checkpoint; this run is stage 'enhancer'"):
+        run(TrainConfig(stage="enhancer", out=str(tmp_path / "e"), steps=2), tracker_stage(), resume=str(last))
+    not_ours = tmp_path / "foreign.pt"
+    torch.save({"model": {}}, not_ours)
+    with pytest.raises(CheckpointError, match="not a mambatrack_ros checkpoint"):
+        run(_cfg(tmp_path, 2, "f"), tracker_stage(), resume=str(not_ours))
+
+
+def _write_sequence(folder: Path, clip: Clip) -> Path:
+    (folder / "img").mkdir(parents=True)
+    for i, f in enumerate(clip.frames):
+        cv2.imwrite(str(folder / "img" / f"{i + 1:04d}.jpg"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    np.savetxt(folder / "groundtruth_rect.txt", clip.boxes, fmt="%d", delimiter=",")
+    return folder
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_smoke_on_cpu_gloo(tmp_path):
+    seq = _write_sequence(tmp_path / "seq", moving_box_clip())
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "mambatrack_ros.training.cli", "tracker", "--out", str(out),
+           "--steps", "2", "--batch-size", "2", "--log-every", "1", "--threads", "1", "--data", f"seq={seq}"]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "world 2" in proc.stdout + proc.stderr
+    state = read_checkpoint(out / "last.pt")["training"]
+    assert state["step"] == 2 and state["config"]["batch_size"] == 2
