@@ -1,15 +1,40 @@
-"""Selective scan (the S6 recurrence of Mamba): the exact reference path.
+"""Selective scan (the S6 recurrence of Mamba): the exact reference and the fast paths behind one call.
 
 `selective_scan_ref` keeps mamba_ssm's `selective_scan_ref` semantics (dt bias, softplus, D skip, z gate,
-fp32 state) so that it can serve as the correctness oracle of every faster path.
+fp32 state) so that it can serve as the correctness oracle of every faster path. `selective_scan_fn` is what
+the model calls; it picks, per call:
+
+- CUDA tensors: mamba_ssm's fused kernel when mamba_ssm is installed, else `selective_scan_logdepth`
+  (pure torch, log2(L) parallel steps: few kernel launches, no overflow);
+- CPU tensors: the compiled kernel of `csrc/selective_scan.cpp` (JIT-built once per machine with
+  `torch.utils.cpp_extension`, cached under TORCH_EXTENSIONS_DIR), else the reference with one warning.
+
+`MAMBATRACK_SCAN=ref` forces the reference everywhere; `MAMBATRACK_SCAN=fast` forbids the silent fallback
+(an error says why the fast path is missing). All paths compute in fp32 and return u's dtype.
 """
 from __future__ import annotations
 
-from typing import Optional
+import logging
+import os
+import shutil
+import threading
+from pathlib import Path
+from typing import Any, Optional
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+log = logging.getLogger(__name__)
+
+SCAN_ENV = "MAMBATRACK_SCAN"
+_MODES = ("auto", "fast", "ref")
+_SOURCE = Path(__file__).with_name("csrc") / "selective_scan.cpp"
+_lock = threading.Lock()
+_ops: Any = None  # torch.ops.mambatrack_scan once loaded
+_load_error: Optional[str] = None
+_mamba_fn: Any = None
+_mamba_checked = False
 
 
 def _expand_bc(x: Tensor, batch: int, dim: int, length: int) -> Tensor:
@@ -20,6 +45,31 @@ def _expand_bc(x: Tensor, batch: int, dim: int, length: int) -> Tensor:
         return x.float()[:, None].expand(batch, dim, x.shape[1], length)
     groups = x.shape[1]  # (B, G, N, L): channel d uses group d // (D // G)
     return x.float().repeat_interleave(dim // groups, dim=1)
+
+
+def _discretize(
+    u: Tensor, delta: Tensor, A: Tensor, B: Tensor, delta_bias: Optional[Tensor], delta_softplus: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """fp32 (u, exp(dt A), dt B u): the per-step decay and input of the recurrence, (B, D, L, N)."""
+    u = u.float()
+    delta = delta.float()
+    if delta_bias is not None:
+        delta = delta + delta_bias[..., None].float()
+    if delta_softplus:
+        delta = F.softplus(delta)
+    batch, dim, length = u.shape
+    Bx = _expand_bc(B, batch, dim, length)
+    delta_a = torch.exp(torch.einsum("bdl,dn->bdln", delta, A.float()))
+    delta_b_u = torch.einsum("bdl,bdnl,bdl->bdln", delta, Bx, u)
+    return u, delta_a, delta_b_u
+
+
+def _finish(y: Tensor, u: Tensor, D: Optional[Tensor], z: Optional[Tensor], dtype: torch.dtype) -> Tensor:
+    """D skip and z gate on the scan output y (B, D, L), back to the input dtype."""
+    out = y if D is None else y + u * D.float()[:, None]
+    if z is not None:
+        out = out * F.silu(z.float())
+    return out.to(dtype)
 
 
 def selective_scan_ref(
@@ -33,30 +83,183 @@ def selective_scan_ref(
     delta_bias: Optional[Tensor] = None,
     delta_softplus: bool = False,
 ) -> Tensor:
-    """Sequential reference. u, delta, z: (B, D, L); A: (D, N); B, C: (B, N, L) or (B, G, N, L)."""
-    dtype_in = u.dtype
-    u = u.float()
-    delta = delta.float()
-    if delta_bias is not None:
-        delta = delta + delta_bias[..., None].float()
-    if delta_softplus:
-        delta = F.softplus(delta)
-    batch, dim, length = u.shape
-    n_state = A.shape[1]
-    Bx = _expand_bc(B, batch, dim, length)
+    """Sequential reference. u, delta, z: (B, D, L); A: (D, N); B, C: (D, N), (B, N, L) or (B, G, N, L)."""
+    uf, delta_a, delta_b_u = _discretize(u, delta, A, B, delta_bias, delta_softplus)
+    batch, dim, length = uf.shape
     Cx = _expand_bc(C, batch, dim, length)
-    delta_a = torch.exp(torch.einsum("bdl,dn->bdln", delta, A.float()))
-    delta_b_u = torch.einsum("bdl,bdnl,bdl->bdln", delta, Bx, u)
-    state = u.new_zeros((batch, dim, n_state))
+    state = uf.new_zeros((batch, dim, A.shape[1]))
     ys = []
-    for i in range(length):
-        state = delta_a[:, :, i] * state + delta_b_u[:, :, i]
-        ys.append(torch.einsum("bdn,bdn->bd", state, Cx[:, :, :, i]))
-    y = torch.stack(ys, dim=2)
-    out = y if D is None else y + u * D.float()[:, None]
-    if z is not None:
-        out = out * F.silu(z.float())
-    return out.to(dtype_in)
+    # unbind, not indexing: autograd then stacks the L step gradients once instead of scattering each
+    # into a full-size zero tensor (which made the reference's backward ~50x slower than its forward).
+    for a_i, bu_i, c_i in zip(delta_a.unbind(2), delta_b_u.unbind(2), Cx.unbind(3)):
+        state = a_i * state + bu_i
+        ys.append(torch.einsum("bdn,bdn->bd", state, c_i))
+    y = torch.stack(ys, dim=2) if ys else uf.new_zeros(uf.shape)
+    return _finish(y, uf, D, z, u.dtype)
+
+
+def selective_scan_logdepth(
+    u: Tensor,
+    delta: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    D: Optional[Tensor] = None,
+    z: Optional[Tensor] = None,
+    delta_bias: Optional[Tensor] = None,
+    delta_softplus: bool = False,
+) -> Tensor:
+    """Pure-torch scan in ceil(log2 L) parallel steps (Hillis-Steele over the affine maps h -> a h + b).
+
+    For GPUs without mamba_ssm: a few dozen kernel launches instead of L. It composes the decays
+    directly (products of exp(dt A)), so unlike the cumsum/exp(-cumsum) closed form it cannot overflow.
+    Memory is O(B D L N) per step, which suits inference; for training on a GPU install mamba_ssm.
+    """
+    uf, a, h = _discretize(u, delta, A, B, delta_bias, delta_softplus)
+    batch, dim, length = uf.shape
+    step = 1
+    while step < length:
+        h = torch.cat([h[:, :, :step], torch.addcmul(h[:, :, step:], a[:, :, step:], h[:, :, :-step])], dim=2)
+        if 2 * step < length:
+            a = torch.cat([a[:, :, :step], a[:, :, step:] * a[:, :, :-step]], dim=2)
+        step *= 2
+    y = torch.einsum("bdln,bdnl->bdl", h, _expand_bc(C, batch, dim, length))
+    return _finish(y, uf, D, z, u.dtype)
+
+
+def _check_inputs(
+    u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor,
+    D: Optional[Tensor], z: Optional[Tensor], delta_bias: Optional[Tensor],
+) -> None:
+    """Shape errors that name the argument, the same for every path."""
+    if u.dim() != 3:
+        raise ValueError(f"selective_scan: u must be (batch, dim, len), got shape {tuple(u.shape)}")
+    batch, dim, length = u.shape
+    if delta.shape != u.shape:
+        raise ValueError(f"selective_scan: delta shape {tuple(delta.shape)} != u shape {tuple(u.shape)}")
+    if A.dim() != 2 or A.shape[0] != dim:
+        raise ValueError(f"selective_scan: A must be (dim={dim}, d_state), got shape {tuple(A.shape)}")
+    n_state = A.shape[1]
+    for name, x in (("B", B), ("C", C)):
+        ok = (
+            (x.dim() == 2 and tuple(x.shape) == (dim, n_state))
+            or (x.dim() == 3 and tuple(x.shape) == (batch, n_state, length))
+            or (x.dim() == 4 and x.shape[0] == batch and x.shape[2:] == (n_state, length)
+                and x.shape[1] > 0 and dim % x.shape[1] == 0)
+        )
+        if not ok:
+            raise ValueError(
+                f"selective_scan: {name} of shape {tuple(x.shape)} must be (dim, N)=({dim}, {n_state}), "
+                f"(batch, N, L)=({batch}, {n_state}, {length}) or (batch, G, N, L) with G dividing {dim}"
+            )
+    for name, x in (("D", D), ("delta_bias", delta_bias)):
+        if x is not None and x.numel() != dim:
+            raise ValueError(f"selective_scan: {name} must have dim={dim} elements, got shape {tuple(x.shape)}")
+    if z is not None and z.shape != u.shape:
+        raise ValueError(f"selective_scan: z shape {tuple(z.shape)} != u shape {tuple(u.shape)}")
+
+
+def _extension_name_and_flags() -> tuple[str, list[str]]:
+    """AVX2+FMA build where the CPU has it (torch's own capability probe), else a portable build; the
+    name differs so a shared TORCH_EXTENSIONS_DIR never hands one CPU the other's binary."""
+    flags = ["-O3", "-fno-math-errno", "-fopenmp"]  # at::parallel_for is OpenMP pragmas in torch's headers
+    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        return "mambatrack_selective_scan_avx2", flags + ["-mavx2", "-mfma"]
+    return "mambatrack_selective_scan_generic", flags
+
+
+def build_fast_scan() -> None:
+    """Compile (first time, tens of seconds) and load the CPU kernel; raise RuntimeError saying why not."""
+    global _ops, _load_error
+    with _lock:
+        if _ops is not None:
+            return
+        compiler = os.environ.get("CXX", "c++")
+        if shutil.which(compiler) is None:
+            _load_error = (f"no C++ compiler '{compiler}' on PATH (set CXX, or install one: "
+                           "sudo apt install g++)")
+            raise RuntimeError(f"cannot build the fast selective scan: {_load_error}")
+        from torch.utils import cpp_extension
+
+        name, flags = _extension_name_and_flags()
+        try:
+            cpp_extension.load(name=name, sources=[str(_SOURCE)], extra_cflags=flags, extra_ldflags=["-fopenmp"],
+                               is_python_module=False)
+        except Exception as exc:  # compiler errors, missing ninja, unwritable cache dir, ...
+            _load_error = f"{type(exc).__name__}: {exc}".strip()
+            raise RuntimeError(
+                f"cannot build the fast selective scan from {_SOURCE}: {_load_error}. Needs a C++17 compiler and "
+                "ninja (pip install ninja); the build cache is TORCH_EXTENSIONS_DIR "
+                "(default ~/.cache/torch_extensions)"
+            ) from exc
+        _ops = torch.ops.mambatrack_scan
+        _load_error = None
+
+
+def fast_scan_available() -> bool:
+    """Whether the compiled CPU kernel can be used (builds it on first call, then cached)."""
+    if _ops is not None:
+        return True
+    if _load_error is not None:
+        return False
+    try:
+        build_fast_scan()
+    except RuntimeError:
+        return False
+    return True
+
+
+class _FastScan(torch.autograd.Function):
+    """The compiled CPU kernel with its compiled backward; saves only the inputs and recomputes states."""
+
+    @staticmethod
+    def forward(ctx: Any, u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor],
+                z: Optional[Tensor], delta_bias: Optional[Tensor], delta_softplus: bool) -> Tensor:
+        ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias)
+        ctx.delta_softplus = delta_softplus
+        out = _ops.selective_scan_fwd(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        return out.to(u.dtype)
+
+    @staticmethod
+    def backward(ctx: Any, dout: Tensor) -> tuple[Optional[Tensor], ...]:
+        inputs = ctx.saved_tensors
+        grads = _ops.selective_scan_bwd(dout, *inputs, ctx.delta_softplus)
+        cast = [None if x is None else g.to(x.dtype) for g, x in zip(grads, inputs)]
+        return (*cast, None)
+
+
+def _mamba_ssm_scan() -> Any:
+    """mamba_ssm's selective_scan_fn if it imports, else None (checked once)."""
+    global _mamba_fn, _mamba_checked
+    if not _mamba_checked:
+        _mamba_checked = True
+        try:
+            from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as fn
+            _mamba_fn = fn
+        except Exception as exc:  # not installed, or built for another torch / CUDA
+            log.info("mamba_ssm not usable (%s); CUDA scans use the pure-torch log-depth path", exc)
+    return _mamba_fn
+
+
+def _scan_mode() -> str:
+    mode = os.environ.get(SCAN_ENV, "auto").strip().lower() or "auto"
+    if mode not in _MODES:
+        raise ValueError(f"{SCAN_ENV}={mode!r}: expected one of {', '.join(_MODES)}")
+    return mode
+
+
+_warned = False
+
+
+def _warn_fallback() -> None:
+    global _warned
+    if not _warned:
+        _warned = True
+        log.warning(
+            "fast selective scan unavailable, using the slow reference (about 50x slower): %s. Fix it and "
+            "pre-build with `python -c 'from mambatrack_ros.model.selective_scan import build_fast_scan; "
+            "build_fast_scan()'`, or set %s=ref to silence this", _load_error, SCAN_ENV,
+        )
 
 
 def selective_scan_fn(
@@ -70,5 +273,20 @@ def selective_scan_fn(
     delta_bias: Optional[Tensor] = None,
     delta_softplus: bool = False,
 ) -> Tensor:
-    """The scan every model block calls; dispatches to the fastest available path."""
-    return selective_scan_ref(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    """The scan every model block calls (mamba_ssm's `selective_scan_fn` semantics); the fastest path."""
+    _check_inputs(u, delta, A, B, C, D, z, delta_bias)
+    args = (u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    mode = _scan_mode()
+    if mode == "ref":
+        return selective_scan_ref(*args)
+    if u.device.type != "cpu":
+        mamba = _mamba_ssm_scan() if u.is_cuda else None
+        if mamba is not None:
+            return mamba(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+        return selective_scan_logdepth(*args)
+    if mode == "fast":
+        build_fast_scan()
+    elif not fast_scan_available():
+        _warn_fallback()
+        return selective_scan_ref(*args)
+    return _FastScan.apply(*args)

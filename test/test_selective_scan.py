@@ -1,0 +1,194 @@
+"""The fast selective scan paths against the sequential reference, forward and backward, and the dispatcher."""
+from __future__ import annotations
+
+import logging
+import shutil
+
+import pytest
+import torch
+
+from mambatrack_ros.model import selective_scan as ss
+
+
+@pytest.fixture(scope="module")
+def fast_kernel() -> None:
+    """Builds (first run on a machine: tens of seconds) or loads the compiled CPU kernel."""
+    if shutil.which("c++") is None:
+        pytest.skip("no C++ compiler: the fast CPU scan cannot be built here")
+    ss.build_fast_scan()
+
+
+def make_inputs(batch, dim, length, n_state, bc="shared", groups=1, softplus=True, seed=0,
+                with_d=True, with_z=True, with_bias=True):
+    """Inputs in Mamba's ranges; without softplus delta (+ bias) is taken positive, as a real dt is."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.randn(batch, dim, length, generator=g)
+    if softplus:
+        delta = torch.randn(batch, dim, length, generator=g) - 1.0
+    else:
+        delta = torch.rand(batch, dim, length, generator=g) * 0.3
+    A = -torch.rand(dim, n_state, generator=g) * 8.0 - 0.5
+    shape = {"shared": (batch, n_state, length), "grouped": (batch, groups, n_state, length),
+             "invariant": (dim, n_state)}[bc]
+    B = torch.randn(*shape, generator=g)
+    C = torch.randn(*shape, generator=g)
+    D = torch.randn(dim, generator=g) if with_d else None
+    z = torch.randn(batch, dim, length, generator=g) if with_z else None
+    bias = None
+    if with_bias:
+        bias = torch.randn(dim, generator=g) * 0.5 if softplus else torch.rand(dim, generator=g) * 0.05
+    return (u, delta, A, B, C, D, z, bias, softplus)
+
+
+CASES = [  # batch, dim, length, d_state, B/C layout, groups
+    (1, 4, 1, 16, "shared", 1),
+    (2, 6, 37, 16, "shared", 1),
+    (1, 8, 200, 16, "grouped", 2),  # crosses a forward block, Vim's fused two directions
+    (2, 12, 19, 8, "grouped", 4),  # the enhancer's four 2D directions
+    (1, 6, 23, 5, "grouped", 3),  # d_state padded to 8
+    (1, 4, 16, 33, "shared", 1),  # run-time state size (no specialisation)
+    (1, 4, 45, 64, "invariant", 1),
+]
+OPTIONS = [dict(), dict(with_d=False, with_z=False, with_bias=False), dict(softplus=False, with_z=False)]
+
+
+def _grads(scan, args, dout):
+    leaves = [a.detach().clone().requires_grad_(True) if isinstance(a, torch.Tensor) else a for a in args]
+    out = scan(*leaves)
+    out.backward(dout)
+    return out.detach(), [x.grad for x in leaves if isinstance(x, torch.Tensor)]
+
+
+def _assert_close_rel(got, want, rel):
+    scale = want.abs().max().item() + 1e-6
+    assert (got - want).abs().max().item() <= rel * scale, f"max abs error beyond {rel} x {scale:.3g}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(map(str, c)))
+@pytest.mark.parametrize("opts", OPTIONS, ids=["all", "bare", "no-softplus"])
+def test_fast_forward_matches_reference(fast_kernel, case, opts):
+    batch, dim, length, n_state, bc, groups = case
+    args = make_inputs(batch, dim, length, n_state, bc, groups, **opts)
+    want = ss.selective_scan_ref(*args)
+    got = ss._FastScan.apply(*args)
+    assert got.shape == want.shape and got.dtype == want.dtype
+    assert (got - want).abs().max().item() <= 1e-4
+
+
+@pytest.mark.parametrize("case", CASES[1:5] + CASES[6:], ids=lambda c: "-".join(map(str, c)))
+@pytest.mark.parametrize("opts", OPTIONS[0::2], ids=["all", "no-softplus"])
+def test_fast_backward_matches_reference_autograd(fast_kernel, case, opts):
+    batch, dim, length, n_state, bc, groups = case
+    args = make_inputs(batch, dim, length, n_state, bc, groups, seed=1, **opts)
+    dout = torch.randn(batch, dim, length, generator=torch.Generator().manual_seed(2))
+    _, want = _grads(ss.selective_scan_ref, args, dout)
+    _, got = _grads(ss._FastScan.apply, args, dout)
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert g.shape == w.shape
+        _assert_close_rel(g, w, 1e-4)
+
+
+def test_backward_over_several_checkpoint_blocks(fast_kernel):
+    """d_state 64 makes the backward split L=600 into 3 recomputed blocks (255 steps each)."""
+    args = make_inputs(1, 2, 600, 64, "shared", seed=3)
+    dout = torch.randn(1, 2, 600, generator=torch.Generator().manual_seed(4))
+    _, want = _grads(ss.selective_scan_ref, args, dout)
+    _, got = _grads(ss._FastScan.apply, args, dout)
+    for g, w in zip(got, want):
+        _assert_close_rel(g, w, 1e-4)
+
+
+def test_threads_split_channels_without_changing_results(fast_kernel):
+    args = make_inputs(2, 64, 96, 16, "grouped", groups=2, seed=5)
+    dout = torch.randn(2, 64, 96, generator=torch.Generator().manual_seed(6))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        out1, grads1 = _grads(ss._FastScan.apply, args, dout)
+        torch.set_num_threads(2)
+        out2, grads2 = _grads(ss._FastScan.apply, args, dout)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(out1, out2)
+    for g1, g2 in zip(grads1, grads2):
+        _assert_close_rel(g2, g1, 1e-6)  # only the order of the partial sums differs
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float64])
+def test_other_dtypes_are_computed_in_fp32_and_returned_as_given(fast_kernel, dtype):
+    args = [a.to(dtype) if isinstance(a, torch.Tensor) else a for a in make_inputs(1, 4, 30, 16)]
+    want = ss.selective_scan_ref(*args)
+    got = ss._FastScan.apply(*args)
+    assert got.dtype == dtype
+    tol = 1e-4 if dtype == torch.float64 else 2e-2
+    _assert_close_rel(got.float(), want.float(), tol)
+    _, grads = _grads(ss._FastScan.apply, args, torch.ones_like(args[0]))
+    assert all(g.dtype == dtype for g in grads)
+
+
+def test_empty_sequence(fast_kernel):
+    args = make_inputs(1, 4, 0, 16)
+    assert ss._FastScan.apply(*args).shape == (1, 4, 0)
+    assert ss.selective_scan_ref(*args).shape == (1, 4, 0)
+
+
+def test_logdepth_path_matches_reference():
+    """The pure-torch path used on GPUs without mamba_ssm (device-agnostic, so checked on the CPU)."""
+    for bc, groups, length in (("shared", 1, 37), ("grouped", 2, 64), ("invariant", 1, 1)):
+        args = make_inputs(2, 4, length, 16, bc, groups)
+        _assert_close_rel(ss.selective_scan_logdepth(*args), ss.selective_scan_ref(*args), 1e-5)
+    args = make_inputs(1, 4, 21, 16, seed=7)
+    dout = torch.randn(1, 4, 21)
+    for g, w in zip(_grads(ss.selective_scan_logdepth, args, dout)[1], _grads(ss.selective_scan_ref, args, dout)[1]):
+        _assert_close_rel(g, w, 1e-4)
+
+
+def test_dispatch_default_uses_fast_kernel_and_env_forces_reference(fast_kernel, monkeypatch):
+    args = make_inputs(1, 4, 30, 16)
+    monkeypatch.delenv(ss.SCAN_ENV, raising=False)
+    assert ss.fast_scan_available()
+    assert torch.equal(ss.selective_scan_fn(*args), ss._FastScan.apply(*args))
+    monkeypatch.setenv(ss.SCAN_ENV, "ref")
+    assert torch.equal(ss.selective_scan_fn(*args), ss.selective_scan_ref(*args))
+    monkeypatch.setenv(ss.SCAN_ENV, "fastest")
+    with pytest.raises(ValueError, match=ss.SCAN_ENV):
+        ss.selective_scan_fn(*args)
+
+
+def test_unbuildable_kernel_falls_back_with_one_warning(monkeypatch, caplog, tmp_path):
+    """No compiler: build_fast_scan says so, selective_scan_fn warns once and uses the reference."""
+    monkeypatch.setattr(ss, "_ops", None)
+    monkeypatch.setattr(ss, "_load_error", None)
+    monkeypatch.setattr(ss, "_warned", False)
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    monkeypatch.delenv(ss.SCAN_ENV, raising=False)
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
+        ss.build_fast_scan()
+    assert not ss.fast_scan_available()
+    args = make_inputs(1, 4, 12, 16)
+    with caplog.at_level(logging.WARNING, logger=ss.__name__):
+        out1 = ss.selective_scan_fn(*args)
+        ss.selective_scan_fn(*args)
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "no C++ compiler" in warnings[0].getMessage()
+    assert torch.equal(out1, ss.selective_scan_ref(*args))
+    monkeypatch.setenv(ss.SCAN_ENV, "fast")
+    with pytest.raises(RuntimeError, match="cannot build"):
+        ss.selective_scan_fn(*args)
+
+
+@pytest.mark.parametrize("field, bad", [
+    ("delta", torch.zeros(1, 4, 9)),
+    ("A", torch.zeros(3, 16)),
+    ("B", torch.zeros(1, 16, 9)),
+    ("C", torch.zeros(1, 3, 16, 10)),
+    ("D", torch.zeros(5)),
+    ("z", torch.zeros(1, 4, 11)),
+])
+def test_bad_shapes_name_the_argument(field, bad):
+    u, delta, A, B, C, D, z, bias, softplus = make_inputs(1, 4, 10, 16)
+    kwargs = dict(u=u, delta=delta, A=A, B=B, C=C, D=D, z=z, delta_bias=bias, delta_softplus=softplus)
+    kwargs[field] = bad
+    with pytest.raises(ValueError, match=f"selective_scan: {field} "):
+        ss.selective_scan_fn(**kwargs)
