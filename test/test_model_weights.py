@@ -155,7 +155,7 @@ def test_own_checkpoint_errors(tmp_path):
     with pytest.raises(CheckpointError, match="format"):
         load_checkpoint(foreign)
     payload = torch.load(path, weights_only=True)
-    payload["config"]["head_channels"] = 32
+    payload["config"]["head_channels"] = model.config.head_channels * 2
     torch.save(payload, foreign)
     with pytest.raises(CheckpointError, match=r"shape mismatch \[head\."):
         load_checkpoint(foreign)
