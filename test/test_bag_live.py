@@ -40,8 +40,9 @@ def test_player_drives_the_node_and_recorder_captures_detections(tmp_path):
         node.wait_for_log(r"mambatrack ready", timeout=180)
         recorder = BagRecorder(client.node, tmp_path / "out", [T.DETECTIONS], on_message=on_message)
         wait_until(lambda: T.DETECTIONS in recorder.subscribed, 30, what="recorder subscribed to /detections")
-        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--wait-subscribers", "20",
-                              "--topics", T.IMAGE, T.PROMPT, T.ROI], tmp_path / "play.log")
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--topics", T.IMAGE, T.PROMPT,
+                              T.ROI, "--wait-subscribers", "20", "--wait-topics", T.IMAGE, T.PROMPT, T.ROI],
+                             tmp_path / "play.log")
         with player:
             player.proc.wait(60)
             assert player.proc.returncode == 0, player.log_text()
