@@ -98,10 +98,10 @@ PAPER = ModelConfig()
 
 # Same structure, sized for real time on 2 CPU cores with the compiled scan. The byte-level tokenizer keeps
 # the language embedding tiny (264 x 128); no pretrained language model exists at this size, so the
-# language encoder is trained. The enhancer is the paper's U-Net with 4 base channels and NO IFSSM block at
-# full resolution (num_blocks (0, 1, 1)): at 256 x 256 the full-resolution IFSSM level costs more than the
-# whole tracking network (measured: 210 vs 81 ms of CPU time per search crop with and without it), and its
-# cost is memory traffic of many small ops, so it does not shrink with the channel count.
+# language encoder is trained. The enhancer keeps the estimator and the restorer U-Net, with 4 base
+# channels and its one IFSSM block in the bottleneck only (num_blocks (0, 0, 1)): an IFSSM block costs
+# memory traffic of many small ops at high resolution, more than FLOPs. Measured CPU time of one 256 x 256 search
+# crop, 1 thread: num_blocks (1, 1, 1) 210 ms, (0, 1, 1) 94 ms, (0, 0, 1) 30 ms; the tracking network is 31 ms.
 TINY = ModelConfig(
     preset="tiny",
     embed_dim=96,
@@ -116,7 +116,7 @@ TINY = ModelConfig(
     cmm_d_state=8,
     head_channels=32,
     mlle_n_feat=4,
-    mlle_num_blocks=(0, 1, 1),
+    mlle_num_blocks=(0, 0, 1),
     mlle_d_state=4,
     mlle_expand=1,
     mlle_ffn_mult=2,
