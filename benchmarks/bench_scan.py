@@ -1,11 +1,13 @@
 """Selective scan speed: the sequential reference against the compiled CPU kernel.
 
-Prints, per shape, the median forward (inference, no autograd), forward with autograd and backward times of
-both paths and the speed-ups, plus the forward max abs error. Reference and fast runs are interleaved
-round by round so that both see the same load on a shared machine; the load average is printed too.
+Prints, per thread count and shape, the forward (inference, no autograd), forward with autograd and backward
+times of both paths and the speed-ups, as medians and as best runs, plus the forward max abs error.
+Reference and fast runs are interleaved round by round so that both see the same load on a shared machine;
+the load average is printed too (on a busy machine, 2-thread runs also wait for the second thread to be
+scheduled, which the best runs mostly leave out).
 
-    .venv/bin/python benchmarks/bench_scan.py            # Vim-S and language-encoder shapes, 2 threads
-    .venv/bin/python benchmarks/bench_scan.py --rounds 3 --threads 1
+    .venv/bin/python benchmarks/bench_scan.py                 # 2 threads, then 1; Vim-S and language shapes
+    .venv/bin/python benchmarks/bench_scan.py --threads 2 --rounds 3
 """
 from __future__ import annotations
 
@@ -92,33 +94,36 @@ def bench_shape(s: Shape, rounds: int, fast_per_round: int) -> None:
             times["fast_fwd"].append(f)
             times["fast_bwd"].append(b)
     med = {k: statistics.median(v) for k, v in times.items()}
+    best = {k: min(v) for k, v in times.items()}
     shape = f"B={s.batch} D={s.dim} L={s.length} N={s.d_state}" + (f" G={s.groups}" if s.groups else "")
     print(f"\n{s.name} ({shape}); forward max abs error {err:.2e}")
-    print(f"  {'':24s}{'reference ms':>14s}{'fast ms':>10s}{'speed-up':>10s}")
+    print(f"  {'':20s}{'median: ref ms':>15s}{'fast ms':>9s}{'speed-up':>9s}{'best: ref ms':>14s}{'fast ms':>9s}"
+          f"{'speed-up':>9s}")
     for label, key in (("forward (no grad)", "inf"), ("forward (autograd)", "fwd"), ("backward", "bwd")):
-        r, f = med[f"ref_{key}"], med[f"fast_{key}"]
-        print(f"  {label:24s}{r:14.2f}{f:10.3f}{r / f:9.1f}x")
-    r, f = med["ref_fwd"] + med["ref_bwd"], med["fast_fwd"] + med["fast_bwd"]
-    print(f"  {'forward + backward':24s}{r:14.2f}{f:10.3f}{r / f:9.1f}x")
-    print(f"  (medians of {rounds} reference / {rounds * fast_per_round} fast runs; "
-          f"fast min forward {min(times['fast_inf']):.3f} ms)")
+        cells = ""
+        for stat in (med, best):
+            r, f = stat[f"ref_{key}"], stat[f"fast_{key}"]
+            cells += f"{r:15.2f}{f:9.3f}{r / f:8.1f}x" if stat is med else f"{r:14.2f}{f:9.3f}{r / f:8.1f}x"
+        print(f"  {label:20s}{cells}")
+    print(f"  ({rounds} reference / {rounds * fast_per_round} fast runs)")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1])
     parser.add_argument("--rounds", type=int, default=7, help="reference runs per shape (median)")
     parser.add_argument("--fast-per-round", type=int, default=5, help="fast runs per reference run")
     opts = parser.parse_args()
-    torch.set_num_threads(opts.threads)
     t0 = time.perf_counter()
     build_fast_scan()
     print(f"fast kernel ready in {time.perf_counter() - t0:.2f} s (build or cache load); "
-          f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
-          f"CPU capability {torch.backends.cpu.get_cpu_capability()}, "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
-    for s in SHAPES:
-        bench_shape(s, opts.rounds, opts.fast_per_round)
+          f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}")
+    for threads in opts.threads:
+        torch.set_num_threads(threads)
+        print(f"\n=== {torch.get_num_threads()} thread(s); load average {os.getloadavg()[0]:.1f} "
+              f"on {os.cpu_count()} CPUs ===")
+        for s in SHAPES:
+            bench_shape(s, opts.rounds, opts.fast_per_round)
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
 

@@ -99,6 +99,18 @@ def test_backward_over_several_checkpoint_blocks(fast_kernel):
         _assert_close_rel(g, w, 1e-4)
 
 
+def test_huge_dt_takes_the_clamped_exp_path(fast_kernel):
+    """dt up to ~100: exp(dt A) underflows; the kernel's clamped exp2 must still match the reference."""
+    u, delta, A, B, C, D, z, bias, softplus = make_inputs(1, 8, 40, 16, seed=8)
+    args = (u, delta * 40.0, A, B, C, D, z, bias, softplus)
+    dout = torch.randn(1, 8, 40, generator=torch.Generator().manual_seed(9))
+    want_out, want = _grads(ss.selective_scan_ref, args, dout)
+    got_out, got = _grads(ss._FastScan.apply, args, dout)
+    _assert_close_rel(got_out, want_out, 1e-5)
+    for g, w in zip(got, want):
+        _assert_close_rel(g, w, 1e-4)
+
+
 def test_threads_split_channels_without_changing_results(fast_kernel):
     args = make_inputs(2, 64, 96, 16, "grouped", groups=2, seed=5)
     dout = torch.randn(2, 64, 96, generator=torch.Generator().manual_seed(6))

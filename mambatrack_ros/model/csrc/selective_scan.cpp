@@ -52,15 +52,13 @@ inline V8 fma(V8 a, V8 b, V8 c) { return {_mm256_fmadd_ps(a.v, b.v, c.v)}; }
 inline V8 vmax(V8 a, V8 b) { return {_mm256_max_ps(a.v, b.v)}; }
 inline V8 vmin(V8 a, V8 b) { return {_mm256_min_ps(a.v, b.v)}; }
 
-// 2^x: x = n + f with n = round(x) from the 1.5 * 2^23 shifter (whose low bits then hold n + 127, the
-// exponent field), and a degree-5 near-minimax polynomial for 2^f on [-1/2, 1/2] (1.6e-7 relative error).
-// x is clamped to [-126, 126] so the result is never inf or denormal (2^-126 stands in for smaller values).
-// The scan feeds it dt * (A log2 e) directly, so exp(dt A) costs 11 vector operations.
-inline V8 vexp2(V8 x) {
+// 2^x for |x| <= 126: x = n + f with n = round(x) from the 1.5 * 2^23 shifter (whose low bits then hold
+// n + 127, the exponent field), and a degree-5 near-minimax polynomial for 2^f on [-1/2, 1/2] (1.6e-7
+// relative error). The scan feeds it dt * (A log2 e) directly: exp(dt A) in 10 vector operations.
+inline V8 vexp2_inrange(V8 x) {
   const __m256 shifter = _mm256_set1_ps(12582912.f + 127.f);
-  const __m256 xc = _mm256_min_ps(_mm256_max_ps(x.v, _mm256_set1_ps(-126.f)), _mm256_set1_ps(126.f));
-  const __m256 t = _mm256_add_ps(xc, shifter);
-  const __m256 f = _mm256_sub_ps(xc, _mm256_sub_ps(t, shifter));
+  const __m256 t = _mm256_add_ps(x.v, shifter);
+  const __m256 f = _mm256_sub_ps(x.v, _mm256_sub_ps(t, shifter));
   __m256 y = _mm256_set1_ps(1.326472731307149e-3f);
   y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(9.671512991189957e-3f));
   y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(5.550733581185341e-2f));
@@ -70,34 +68,19 @@ inline V8 vexp2(V8 x) {
   return {_mm256_mul_ps(y, _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_castps_si256(t), 23)))};
 }
 
-// log(1 + x) for x in [0, 1] (all softplus needs): Cephes logf on w = 1 + x in [1, 2], then Kahan's
-// correction x / (w - 1) that restores the digits lost in forming w for small x.
+// log(1 + x) for x in [0, 1] (all softplus needs): 2 atanh(s) with s = x / (2 + x) in [0, 1/3], a series
+// in s^2 <= 1/9 whose truncation error is below 2e-8 relative; exact for tiny x, where log1p matters.
 inline V8 vlog1p_unit(V8 x) {
-  const __m256 one = _mm256_set1_ps(1.f);
-  const __m256 w = _mm256_add_ps(one, x.v);
-  const __m256 big = _mm256_cmp_ps(w, _mm256_set1_ps(1.41421356237f), _CMP_GT_OQ);
-  const __m256 e = _mm256_and_ps(big, one);
-  const __m256 m = _mm256_blendv_ps(w, _mm256_mul_ps(w, _mm256_set1_ps(0.5f)), big);
-  const __m256 f = _mm256_sub_ps(m, one);
-  const __m256 z = _mm256_mul_ps(f, f);
-  __m256 y = _mm256_set1_ps(7.0376836292e-2f);
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(-1.1514610310e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(1.1676998740e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(-1.2420140846e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(1.4249322787e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(-1.6668057665e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(2.0000714765e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(-2.4999993993e-1f));
-  y = _mm256_fmadd_ps(y, f, _mm256_set1_ps(3.3333331174e-1f));
-  y = _mm256_mul_ps(_mm256_mul_ps(y, f), z);
-  y = _mm256_fmadd_ps(e, _mm256_set1_ps(-2.12194440e-4f), y);
-  y = _mm256_fmadd_ps(z, _mm256_set1_ps(-0.5f), y);
-  __m256 logw = _mm256_add_ps(f, y);
-  logw = _mm256_fmadd_ps(e, _mm256_set1_ps(0.693359375f), logw);
-  const __m256 d = _mm256_sub_ps(w, one);
-  const __m256 exact = _mm256_cmp_ps(d, _mm256_setzero_ps(), _CMP_EQ_OQ);
-  const __m256 corrected = _mm256_mul_ps(logw, _mm256_div_ps(x.v, _mm256_blendv_ps(d, one, exact)));
-  return {_mm256_blendv_ps(corrected, x.v, exact)};
+  const __m256 s = _mm256_div_ps(x.v, _mm256_add_ps(x.v, _mm256_set1_ps(2.f)));
+  const __m256 w = _mm256_mul_ps(s, s);
+  __m256 y = _mm256_set1_ps(1.f / 13.f);
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f / 11.f));
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f / 9.f));
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f / 7.f));
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f / 5.f));
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f / 3.f));
+  y = _mm256_fmadd_ps(y, w, _mm256_set1_ps(1.f));
+  return {_mm256_mul_ps(_mm256_add_ps(s, s), y)};
 }
 
 // Lane i = the sum of the 8 floats rows[8i .. 8i+7]: eight horizontal sums for the price of about one.
@@ -129,7 +112,7 @@ inline V8 operator/(V8 a, V8 b) { return lanewise(a, b, [](float x, float y) { r
 inline V8 fma(V8 a, V8 b, V8 c) { return a * b + c; }
 inline V8 vmax(V8 a, V8 b) { return lanewise(a, b, [](float x, float y) { return std::max(x, y); }); }
 inline V8 vmin(V8 a, V8 b) { return lanewise(a, b, [](float x, float y) { return std::min(x, y); }); }
-inline V8 vexp2(V8 x) { V8 r; for (int i = 0; i < kLanes; ++i) r.v[i] = std::exp2(std::max(-126.f, std::min(126.f, x.v[i]))); return r; }
+inline V8 vexp2_inrange(V8 x) { V8 r; for (int i = 0; i < kLanes; ++i) r.v[i] = std::exp2(x.v[i]); return r; }
 inline V8 vlog1p_unit(V8 x) { V8 r; for (int i = 0; i < kLanes; ++i) r.v[i] = std::log1p(x.v[i]); return r; }
 inline V8 reduce8(const float* rows) {
   V8 r;
@@ -143,6 +126,9 @@ inline V8 reduce8(const float* rows) {
 
 #endif
 
+constexpr float kExp2Range = 126.f;
+// Any x: clamped so that the result is never inf or denormal (2^-126 stands in for smaller values).
+inline V8 vexp2(V8 x) { return vexp2_inrange(vmin(vmax(x, V8::set1(-kExp2Range)), V8::set1(kExp2Range))); }
 constexpr float kLog2e = 1.44269504088896341f;
 constexpr float kLn2 = 0.693147180559945309f;
 inline V8 vexp(V8 x) { return vexp2(x * V8::set1(kLog2e)); }
@@ -153,6 +139,11 @@ inline float hsum(V8 x) {
   float s = 0.f;
   for (float e : tmp) s += e;
   return s;
+}
+inline float hmax(V8 x) {
+  float tmp[kLanes];
+  x.store(tmp);
+  return *std::max_element(tmp, tmp + kLanes);
 }
 inline V8 softplus(V8 x) { return vmax(x, V8::zero()) + vlog1p_unit(vexp(vmin(x, V8::zero() - x))); }
 inline V8 sigmoid(V8 x) { return V8::set1(1.f) / (V8::set1(1.f) + vexp(V8::zero() - x)); }
@@ -303,6 +294,7 @@ void for_channel_parts(const Problem& p, int64_t parts, const F& fn) {
 // Per-block time-major inputs of one channel: raw delta (+ bias), dt, dt*u, u, z, all padded to 8.
 struct BlockInputs {
   std::vector<float> u, x, dt, dtu, z;
+  float max_abs_dt = 0.f;  // with the channel's max |A log2 e|: may the scan skip exp2's clamp?
   explicit BlockInputs(int64_t cap) : u(cap), x(cap), dt(cap), dtu(cap), z(cap) {}
 
   void load(const Problem& p, int64_t b, int64_t d, int64_t t0, int64_t n) {
@@ -310,21 +302,26 @@ struct BlockInputs {
     copy_pad(p.delta_ptr + p.row(b, d) + t0, n, x.data());
     if (p.z_ptr) copy_pad(p.z_ptr + p.row(b, d) + t0, n, z.data());
     const V8 bias = V8::set1(p.dbias_ptr ? p.dbias_ptr[d] : 0.f);
+    V8 amax = V8::zero();
     for (int64_t i = 0; i < n; i += kLanes) {
       const V8 xi = V8::load(&x[i]) + bias;
       xi.store(&x[i]);
       const V8 dti = p.softplus ? softplus(xi) : xi;
       dti.store(&dt[i]);
       (dti * V8::load(&u[i])).store(&dtu[i]);
+      amax = vmax(amax, vmax(dti, V8::zero() - dti));
     }
+    max_abs_dt = hmax(amax);
   }
+  bool exp2_in_range(float max_abs_a) const { return max_abs_dt * max_abs_a <= kExp2Range; }
 };
 
 // The recurrence over one block of n steps, carrying the state h. Template flags choose what is recorded:
 // kLanesOut: the 8-lane partial sums of C_t . h_t (reduced to y afterwards, 8 steps at a time);
 // kRecord: h_t at hist[(i + 1) * npad] and exp(dt_t A) at decay[i * npad], for the backward.
-// NV > 0 fixes the state's vector count at compile time so the state stays in registers.
-template <int NV, bool kLanesOut, bool kRecord>
+// NV > 0 fixes the state's vector count at compile time so the state stays in registers; kClamp = false
+// is for blocks whose dt A log2 e is known to lie within exp2's range (the usual case; 12% faster).
+template <int NV, bool kLanesOut, bool kRecord, bool kClamp = true>
 void scan_block(int64_t npad, const V8* A, V8* h, const BlockInputs& in, int64_t n, const float* Bp, int64_t bst,
                 const float* Cp, int64_t cst, float* lanes, float* hist, float* decay) {
   constexpr int kMaxV = NV > 0 ? NV : kMaxState / kLanes;
@@ -339,7 +336,7 @@ void scan_block(int64_t npad, const V8* A, V8* h, const BlockInputs& in, int64_t
     const V8 vdtu = V8::set1(in.dtu[i]);
     V8 acc = V8::zero();
     for (int v = 0; v < nv; ++v) {
-      const V8 a = vexp2(vdt * Al[v]);
+      const V8 a = kClamp ? vexp2(vdt * Al[v]) : vexp2_inrange(vdt * Al[v]);
       hl[v] = fma(a, hl[v], vdtu * V8::load(Bp + kLanes * v));
       if (kLanesOut) acc = fma(hl[v], V8::load(Cp + kLanes * v), acc);
       if (kRecord) {
@@ -350,6 +347,22 @@ void scan_block(int64_t npad, const V8* A, V8* h, const BlockInputs& in, int64_t
     if (kLanesOut) acc.store(lanes + kLanes * i);
   }
   for (int v = 0; v < nv; ++v) h[v] = hl[v];
+}
+
+// fn(std::false_type) for a block whose exp2 arguments are in range, else fn(std::true_type) (clamped).
+template <class F>
+void with_clamp(bool in_range, const F& fn) {
+  if (in_range) {
+    fn(std::false_type{});
+  } else {
+    fn(std::true_type{});
+  }
+}
+
+inline float max_abs(const float* x, int64_t n) {
+  float m = 0.f;
+  for (int64_t i = 0; i < n; ++i) m = std::max(m, std::fabs(x[i]));
+  return m;
 }
 
 template <int NV>
@@ -366,6 +379,7 @@ void forward_channels(const Problem& p, int64_t c0, int64_t c1, float* out) {
       A[v] = V8::load(p.A_ptr + d * p.npad + kLanes * v);
       h[v] = V8::zero();
     }
+    const float a_max = max_abs(p.A_ptr + d * p.npad, p.npad);
     const float* Bbase = p.B_ptr + p.B.layout.offset(b, d);
     const float* Cbase = p.C_ptr + p.C.layout.offset(b, d);
     const V8 vD = V8::set1(p.D_ptr ? p.D_ptr[d] : 0.f);
@@ -373,8 +387,10 @@ void forward_channels(const Problem& p, int64_t c0, int64_t c1, float* out) {
     for (int64_t t0 = 0; t0 < p.len; t0 += kFwdBlock) {
       const int64_t n = std::min(kFwdBlock, p.len - t0);
       in.load(p, b, d, t0, n);
-      scan_block<NV, true, false>(p.npad, A, h, in, n, Bbase + t0 * bst, bst, Cbase + t0 * cst, cst, lanes.data(),
-                                  nullptr, nullptr);
+      with_clamp(in.exp2_in_range(a_max), [&](auto clamp) {
+        scan_block<NV, true, false, decltype(clamp)::value>(p.npad, A, h, in, n, Bbase + t0 * bst, bst,
+                                                            Cbase + t0 * cst, cst, lanes.data(), nullptr, nullptr);
+      });
       for (int64_t i = 0; i < n; i += kLanes) {
         const V8 ui = V8::load(&in.u[i]);
         V8 yi = fma(vD, ui, reduce8(&lanes[kLanes * i]));
@@ -455,6 +471,7 @@ void backward_channels(const Problem& p, const float* dout, int64_t c0, int64_t 
       A[v] = V8::load(p.A_ptr + d * p.npad + kLanes * v);
       h[v] = dh[v] = dA[v] = V8::zero();
     }
+    const float a_max = max_abs(p.A_ptr + d * p.npad, p.npad);
     const int64_t boff = p.B.layout.offset(b, d), coff = p.C.layout.offset(b, d);
     const float* Bbase = p.B_ptr + boff;
     const float* Cbase = p.C_ptr + coff;
@@ -480,8 +497,11 @@ void backward_channels(const Problem& p, const float* dout, int64_t c0, int64_t 
       copy_pad(dout + row + t0, n, go.data());
       std::copy(ckpt.begin() + k * p.npad, ckpt.begin() + (k + 1) * p.npad, hist.begin());
       for (int v = 0; v < nv; ++v) h[v] = V8::load(&hist[kLanes * v]);
-      scan_block<NV, true, true>(p.npad, A, h, in, n, Bbase + t0 * bst, bst, Cbase + t0 * cst, cst, lanes.data(),
-                                 hist.data(), decay.data());
+      with_clamp(in.exp2_in_range(a_max), [&](auto clamp) {
+        scan_block<NV, true, true, decltype(clamp)::value>(p.npad, A, h, in, n, Bbase + t0 * bst, bst,
+                                                           Cbase + t0 * cst, cst, lanes.data(), hist.data(),
+                                                           decay.data());
+      });
       for (int64_t i = 0; i < n; i += kLanes) {  // y, then the gate's gradient and dL/dy
         const V8 ui = V8::load(&in.u[i]);
         const V8 yi = fma(vD, ui, reduce8(&lanes[kLanes * i]));
