@@ -256,7 +256,7 @@ def _warn_fallback() -> None:
     if not _warned:
         _warned = True
         log.warning(
-            "fast selective scan unavailable, using the slow reference (about 50x slower): %s. Fix it and "
+            "fast selective scan unavailable, using the sequential reference (tens of times slower): %s. Fix it and "
             "pre-build with `python -c 'from mambatrack_ros.model.selective_scan import build_fast_scan; "
             "build_fast_scan()'`, or set %s=ref to silence this", _load_error, SCAN_ENV,
         )
