@@ -221,8 +221,8 @@ def rgb_to_compressed(frame: np.ndarray, header: Header | None = None, fmt: str 
     return msg
 
 
-def frame_of(msg: Image | CompressedImage) -> np.ndarray:
-    """The RGB frame of either image message type, so callers need not branch on the topic type."""
-    if isinstance(msg, CompressedImage):
+def frame_of(msg) -> np.ndarray:
+    """The RGB frame of an Image or CompressedImage (or their msg_adapters.cdr views), whichever it is."""
+    if hasattr(msg, "format"):
         return compressed_to_rgb(msg)
     return image_to_rgb(msg)

@@ -15,12 +15,12 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import Image, RegionOfInterest
+from sensor_msgs.msg import CompressedImage, Image, RegionOfInterest
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from vision_msgs.msg import Detection2DArray
 
-from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns
+from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
 from msg_adapters.diagnostics import read_diagnostics
 from ros_helpers import REPO, NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
@@ -52,7 +52,7 @@ class Harness:
         self.sent.add(stamp)
         return rgb_to_image(moving_square(self._frame % 40) if frame is None else frame, make_header(stamp, "camera"))
 
-    def result(self, msg: Image, publisher=None, timeout: float = 90.0) -> Detection2DArray:
+    def result(self, msg: Image | CompressedImage, publisher=None, timeout: float = 90.0) -> Detection2DArray:
         """Publish ``msg`` (again every 3 s: best effort may lose it) until its detections come back."""
         publisher = publisher or self.camera
         stamp = stamp_ns(msg.header)
@@ -90,6 +90,11 @@ class Harness:
             name=name, value=ParameterValue(type=kind, **{field: value}))])
         (result,) = self.client.call(SetParameters, "/mambatrack/set_parameters", request, timeout=60).results
         return result.successful, result.reason
+
+    def fresh_status(self):
+        """The node's next diagnostics status (published after this call)."""
+        self.diagnostics.clear()
+        return self.status(lambda s: True)
 
     def status(self, predicate, timeout: float = 30.0):
         """The first diagnostics status of our node satisfying ``predicate``."""
@@ -143,6 +148,19 @@ def test_reliable_camera_also_matches(harness):
     harness.client.wait_for_subscribers(reliable_camera)
     assert harness.result(harness.image(), publisher=reliable_camera).detections
     harness.client.node.destroy_publisher(reliable_camera)
+
+
+def test_compressed_images_after_subscribing_at_run_time(harness):
+    ok, reason = harness.set_parameter("subscribe_compressed", True)
+    assert ok, reason
+    compressed = harness.client.publisher(CompressedImage, "image/compressed", BEST_EFFORT)
+    harness.client.wait_for_subscribers(compressed)
+    stamp = time.time_ns()
+    harness.sent.add(stamp)
+    msg = rgb_to_compressed(moving_square(3), make_header(stamp, "camera"), "jpeg")
+    assert harness.result(msg, publisher=compressed).detections
+    harness.client.node.destroy_publisher(compressed)
+    assert harness.set_parameter("subscribe_compressed", False)[0]
 
 
 def test_debug_and_enhanced_images_carry_the_image_header(harness):
@@ -302,7 +320,7 @@ def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
     harness.start((360.0, 450.0, 240.0, 180.0), frame)
     msg = harness.image(frame=frame)
     rss0 = harness.proc.rss_bytes()
-    before = harness.status(lambda s: True).values
+    before = harness.fresh_status().values
     dropped0, received0 = int(before["frames_dropped"]), int(before["frames_received"])
     flood: set[int] = set()
     rss_max, start = rss0, time.monotonic()
@@ -321,7 +339,7 @@ def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
     got = sorted((stamp_ns(m.header), t) for t, m in harness.detections.timed if stamp_ns(m.header) in flood)
     latencies = [(t - s) / 1e9 for s, t in got]
     gaps = [(b - a) / 1e9 for (a, _), (b, _) in zip(got, got[1:])]
-    after = harness.status(lambda s: int(s.values["frames_dropped"]) > dropped0, timeout=10).values
+    after = harness.fresh_status().values
     dropped, received = int(after["frames_dropped"]) - dropped0, int(after["frames_received"]) - received0
     print(f"\nflood: published {len(flood)} in {elapsed:.1f} s, node received {received}, dropped in the mailbox "
           f"{dropped}, results {len(got)}, "

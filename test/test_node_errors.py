@@ -37,6 +37,7 @@ def test_worker_exception_is_reported_and_the_node_keeps_serving(tmp_path, capfd
         with RosClient("errors_test") as client:
             diagnostics = client.collect(DiagnosticArray, "/diagnostics", 10)
             detections = client.collect(Detection2DArray, "detections", 10)
+            diagnostics.wait_for(timeout=30, what="the first diagnostics")
             node._guarded(node._pipeline.tracker.update, moving_square(0))  # the worker's error path, for real
 
             def failed(msg):

@@ -37,7 +37,11 @@ from mambatrack_ros.node.qos import (
 from mambatrack_ros.node.stats import NodeStats
 from mambatrack_ros.tracking.tracker import TrackState
 from msg_adapters import ImageFormatError, MessageFieldError, roi_to_box, string_text
+from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.diagnostics import make_diagnostics
+
+
+ERROR_HOLD_S = 5.0  # a worker error keeps /diagnostics at ERROR this long, so a monitor cannot miss it
 
 
 class LogThrottle:
@@ -128,9 +132,11 @@ class MambaTrackNode(Node):
         for sub in self._image_subs:
             self.destroy_subscription(sub)
         qos = image_qos(self._settings.image_reliability)
-        self._image_subs = [self.create_subscription(Image, "image", self._on_image, qos)]
+        # raw=True: the callback keeps the serialized bytes; only frames the worker takes are read (zero-copy)
+        self._image_subs = [self.create_subscription(Image, "image", self._on_image, qos, raw=True)]
         if self._settings.subscribe_compressed:
-            self._image_subs.append(self.create_subscription(CompressedImage, "image/compressed", self._on_image, qos))
+            self._image_subs.append(self.create_subscription(CompressedImage, "image/compressed",
+                                                             self._on_compressed, qos, raw=True))
 
     # --- executor side --------------------------------------------------------------------------------------
 
@@ -139,10 +145,16 @@ class MambaTrackNode(Node):
         if suppressed is not None:
             self.get_logger().warning(text + (f" (repeated {suppressed} more times)" if suppressed else ""))
 
-    def _on_image(self, msg: Image | CompressedImage) -> None:
+    def _on_image(self, raw: bytes) -> None:
+        self._post(raw, image_from_cdr)
+
+    def _on_compressed(self, raw: bytes) -> None:
+        self._post(raw, compressed_from_cdr)
+
+    def _post(self, raw: bytes, reader) -> None:
         self._stats.received()
         if self._settings.enabled:
-            self._mailbox.post_frame(msg)
+            self._mailbox.post_frame((raw, reader, time.perf_counter()))
 
     def _on_prompt(self, msg: String) -> None:
         try:
@@ -204,8 +216,8 @@ class MambaTrackNode(Node):
         lat = sorted(window.latencies_ms)
         state = self._last_state
         enabled = self._settings.enabled
-        if window.errors:
-            level, message = "error", f"worker errors: {self._stats.last_error}"
+        if self._stats.seconds_since_error() < ERROR_HOLD_S:
+            level, message = "error", f"worker error: {self._stats.last_error}"
         elif not enabled:
             level, message = "ok", "disabled"
         elif state is TrackState.LOST or window.rejected:
@@ -221,6 +233,7 @@ class MambaTrackNode(Node):
             "input_rate_hz": window.received / window.seconds if window.seconds > 0 else 0.0,
             "latency_ms_mean": sum(lat) / len(lat) if lat else "",
             "latency_ms_max": lat[-1] if lat else "",
+            **{f"stage_{name}_ms": value for name, value in window.stage_ms.items()},
             "frames_received": window.total_received, "frames_processed": window.total_processed,
             "frames_dropped": self._mailbox.dropped, "frames_rejected": window.total_rejected,
             "worker_errors": window.total_errors, "last_error": self._stats.last_error,
@@ -262,7 +275,10 @@ class MambaTrackNode(Node):
         if work.roi is not None:
             self._pipeline.on_roi(work.roi)
 
-    def _process(self, msg: Image | CompressedImage) -> None:
+    def _process(self, posted: tuple[bytes, Any, float]) -> None:
+        raw, reader, posted_at = posted
+        start = time.perf_counter()
+        msg = reader(raw)
         settings = self._settings
         want_enhanced = settings.publish_enhanced_image and self._enhanced_pub.get_subscription_count() > 0
         want_debug = settings.publish_debug_image and self._debug_pub.get_subscription_count() > 0
@@ -272,7 +288,9 @@ class MambaTrackNode(Node):
             self._enhanced_pub.publish(out.enhanced)
         if out.debug is not None:
             self._debug_pub.publish(out.debug)
-        self._stats.processed((self.get_clock().now().nanoseconds - out.stamp_ns) / 1e6)
+        stages = {"wait": (start - posted_at) * 1e3, **out.timings_ms,
+                  "publish": (time.perf_counter() - start) * 1e3 - sum(out.timings_ms.values())}
+        self._stats.processed((self.get_clock().now().nanoseconds - out.stamp_ns) / 1e6, stages)
         result = out.result
         state = TrackState.IDLE if result is None else result.state
         if out.started:

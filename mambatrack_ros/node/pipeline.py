@@ -18,6 +18,7 @@ from vision_msgs.msg import Detection2DArray
 from mambatrack_ros.node.overlay import draw_overlay
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
 from msg_adapters import frame_of, rgb_to_image, stamp_ns
+from msg_adapters.cdr import CompressedImageView, ImageView
 from msg_adapters.detections import make_detections
 
 log = logging.getLogger(__name__)
@@ -134,9 +135,12 @@ class TrackingPipeline:
         """Apply a new tracker configuration; raises (and changes nothing) when it cannot."""
         self.tracker.reconfigure(config)
 
-    def process(self, image_msg: Image | CompressedImage, want_enhanced: bool = False,
-                want_debug: bool = False) -> PipelineOutput:
-        """One frame. Raises msg_adapters.ImageFormatError for an image that cannot be decoded."""
+    def process(self, image_msg: Image | CompressedImage | ImageView | CompressedImageView,
+                want_enhanced: bool = False, want_debug: bool = False) -> PipelineOutput:
+        """One frame (a message, or a msg_adapters.cdr view of a serialized one).
+
+        Raises msg_adapters.ImageFormatError for an image that cannot be decoded.
+        """
         t0 = time.perf_counter()
         frame = frame_of(image_msg)
         t1 = time.perf_counter()
