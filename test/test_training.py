@@ -94,7 +94,7 @@ def test_a_few_steps_lower_the_loss():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     assert losses[-1] < 0.8 * losses[0], f"loss did not go down: {losses}"
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.tracking.tracker import TrackerConfig
@@ -74,11 +74,19 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences (0: all)")
     trk.add_argument("--val-enhance", default="never", choices=("auto", "always", "never"),
                      help="the tracker's enhance_mode during validation")
+    ren = sub.add_parser("render", help="render generated night flights once into a cache folder")
+    ren.add_argument("out", help="cache folder (<seed>.npy + <seed>.json)")
+    ren.add_argument("--seeds", default="1000:1066", help="FIRST:END (end excluded)")
+    ren.add_argument("--fps", type=float, default=30.0)
+    ren.add_argument("--frames", type=int, default=100)
+    ren.add_argument("--target", default="random", choices=("vehicle", "person", "random"))
+    ren.add_argument("--export", default="", help="also write the flights as OTB-layout sequences here")
     exp = sub.add_parser("export", help="strip the training state: a release checkpoint for weights/")
     exp.add_argument("checkpoint")
     exp.add_argument("output")
     exp.add_argument("--preset", default="", help="refuse a checkpoint of another preset")
     exp.add_argument("--card", default="", help="JSON file of facts (data, steps, metrics) stored as 'card'")
+    exp.add_argument("--enhancer", default="", help="take the enhancer (mlle.*) from this stage-1 checkpoint")
     return ap
 
 
@@ -155,13 +163,29 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
     return build
 
 
+def _summary(training: dict) -> dict:
+    return {"step": training.get("step"), "config": training.get("config"),
+            "val": (training.get("history", {}).get("val") or [])[-3:]}
+
+
+def take_enhancer(model: nn.Module, path: str) -> None:
+    """Copy the stage-1 enhancer into `model`; both must have the same enhancer configuration."""
+    donor = load_checkpoint(path, device="cpu", expect_preset=model.config.preset)
+    mine = {k: v for k, v in model.config.to_dict().items() if k.startswith("mlle_")}
+    theirs = {k: v for k, v in donor.config.to_dict().items() if k.startswith("mlle_")}
+    if mine != theirs:
+        raise CheckpointError(f"{path}: enhancer config {theirs} differs from the tracker's {mine}")
+    model.mlle.load_state_dict(donor.mlle.state_dict())
+
+
 def export(args: argparse.Namespace) -> Path:
     """Model weights + config + preset + version (+ a card), without optimiser state: small and final."""
     model = load_checkpoint(args.checkpoint, device="cpu", expect_preset=args.preset or None)
-    raw = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-    training = raw.get("training", {})
-    extra = {"trained": {"step": training.get("step"), "config": training.get("config"),
-                         "history_tail": (training.get("history", {}).get("val") or [])[-3:]}}
+    training = read_checkpoint(args.checkpoint).get("training", {})
+    extra = {"trained": {"tracker": _summary(training)}}
+    if args.enhancer:
+        take_enhancer(model, args.enhancer)
+        extra["trained"]["enhancer"] = _summary(read_checkpoint(args.enhancer).get("training", {}))
     if args.card:
         extra["card"] = json.loads(Path(args.card).read_text())
     out = Path(args.output)
@@ -171,12 +195,24 @@ def export(args: argparse.Namespace) -> Path:
     return out
 
 
+def render(args: argparse.Namespace) -> None:
+    from mambatrack_ros.synthetic.night_flight import NightFlightConfig
+    from mambatrack_ros.training.synthetic_cache import export_sequences, render_cache
+
+    first, _, end = args.seeds.partition(":")
+    seeds = list(range(int(first), int(end))) if end else [int(first)]
+    config = NightFlightConfig(fps=args.fps, num_frames=args.frames, target=args.target)
+    render_cache(args.out, seeds, config)
+    if args.export:
+        print(f"wrote {len(export_sequences(args.out, args.export))} sequences under {args.export}")
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = parser().parse_args(argv)
     try:
-        if args.command == "export":
-            export(args)
+        if args.command in ("export", "render"):
+            (export if args.command == "export" else render)(args)
             return 0
         cfg = _config(args)
         build = enhancer_stage(args, cfg) if args.command == "enhancer" else tracker_stage(args, cfg)

@@ -8,7 +8,6 @@ Enhancer kinds: `day` (normal-light frames to darken: a sequence folder, a datas
 """
 from __future__ import annotations
 
-import logging
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,8 +17,6 @@ from mambatrack_ros.datasets.training_sets import IMAGE_SUFFIXES, load_coco, loa
     load_webuav3m
 from mambatrack_ros.training.sources import Clip, ClipSource, PatchSource, Source, StaticSource, pick_prompt, \
     read_rgb
-
-log = logging.getLogger(__name__)
 
 TRACKER_KINDS = ("synthetic", "seq", "trackingnet", "webuav3m", "coco", "patches")
 ENHANCER_KINDS = ("day", "lol")

@@ -87,7 +87,7 @@ class EnhancerObjective(nn.Module):
         device = next(self.model.parameters()).device
         out = self.model.enhance(batch["low"].to(device))
         loss = nn.functional.l1_loss(out, batch["normal"].to(device))
-        return loss, {"l1": float(loss)}
+        return loss, {"l1": float(loss.detach())}
 
 
 def held_out_pairs(data: EnhancerData, count: int, size: int = 256, seed: int = 12345) -> list[tuple[np.ndarray,

@@ -6,7 +6,6 @@ tensors are the sampler's job, so every source is cropped exactly like the track
 """
 from __future__ import annotations
 
-import logging
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +16,6 @@ import numpy as np
 
 from mambatrack_ros.datasets.sequences import Sequence
 
-log = logging.getLogger(__name__)
 
 GENERIC_PROMPT = "the target"
 Box = tuple[float, float, float, float]

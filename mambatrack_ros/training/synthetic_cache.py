@@ -9,6 +9,7 @@ import json
 import logging
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
@@ -51,3 +52,19 @@ def load_cache(folder: str | Path, hide_occluded: bool = True) -> list[Clip]:
     if not clips:
         raise FileNotFoundError(f"{folder}: no cached synthetic flights (<seed>.json + <seed>.npy)")
     return clips
+
+
+def export_sequences(folder: str | Path, out: str | Path) -> list[Path]:
+    """Cached flights as OTB-layout sequence folders (`img/%04d.png`, `groundtruth_rect.txt` with the true
+    boxes, `language.txt`), so `mambatrack-eval` scores them like any benchmark. PNG keeps the noise exact."""
+    out = Path(out)
+    written = []
+    for clip in load_cache(folder, hide_occluded=False):
+        seq = out / clip.name
+        (seq / "img").mkdir(parents=True, exist_ok=True)
+        for i in range(len(clip.frames)):
+            cv2.imwrite(str(seq / "img" / f"{i + 1:04d}.png"), cv2.cvtColor(clip.frame(i), cv2.COLOR_RGB2BGR))
+        np.savetxt(seq / "groundtruth_rect.txt", clip.boxes, fmt="%.2f", delimiter=",")
+        (seq / "language.txt").write_text(clip.prompt + "\n")
+        written.append(seq)
+    return written
