@@ -18,7 +18,8 @@ def main(args: list[str] | None = None) -> int:
         rclpy.try_shutdown()
         return 0
     except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA requested but absent
-        detail = "" if isinstance(err, ValueError) else "\n" + traceback.format_exc()
+        # ValueError: a parameter; RuntimeError: CheckpointError or CUDA absent. Their text says it all.
+        detail = "" if isinstance(err, (ValueError, RuntimeError)) else "\n" + traceback.format_exc()
         rclpy.logging.get_logger("mambatrack").fatal(f"cannot start: {type(err).__name__}: {err}{detail}")
         rclpy.try_shutdown()
         return 1
