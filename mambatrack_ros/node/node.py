@@ -103,7 +103,7 @@ class MambaTrackNode(Node):
         self.create_subscription(String, "prompt", self._on_prompt, PROMPT_QOS)
         self.create_subscription(RegionOfInterest, "init_roi", self._on_roi, COMMAND_QOS)
         self.create_service(SetBool, "enable", self._on_enable)
-        self._reset_srv = self.create_service(Trigger, "reset", self._on_reset)
+        self.create_service(Trigger, "reset", self._on_reset)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._diag_timer = self.create_timer(self._settings.diagnostics_period, self._publish_diagnostics,
                                              clock=self._steady)
