@@ -1,11 +1,13 @@
 """End-to-end node latency against the bare tracker call on the same frames.
 
-    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--device auto]
+    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--size 640x480]
 
-For each preset: (1) ``Tracker.update`` timed in this process; (2) the node in its own process, fed one
-frame at a time over DDS (reliable, wait for each result, so nothing is dropped), timed from the image
-stamp (taken just before publish) to the Detection2DArray arriving back here; (3) the bare call again, so
-load drift on a shared machine shows. Target: node median - bare median < max(10 % of bare, 3 ms).
+For each preset, per frame: ``Tracker.update`` timed in this process, then the same frame through the node
+in its own process over DDS (reliable, one frame in flight, so nothing is dropped), timed from the image
+stamp (taken just before publish) to the Detection2DArray arriving back here. Pairing the two per frame
+keeps the comparison fair on a shared machine whose load drifts. Target: the median per-frame difference
+< max(10 % of the bare median, 3 ms). First, the transport floor: the same frames through the smallest
+possible rclpy node (answer on receipt). The node's own per-stage timings come from its /diagnostics.
 Weights do not change the speed: without ``mambatrack_ros/weights/<preset>.pt`` a random-weight
 checkpoint of the preset is used. Frames: a real UAV123 sequence from ../shared/data when present, else a
 synthetic scene.
@@ -113,6 +115,46 @@ def paired(config: TrackerConfig, checkpoint: str, frames: list[np.ndarray], box
     return bare_ms, node_ms, stage_means(diagnostics.messages)
 
 
+ECHO = """
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+from vision_msgs.msg import Detection2DArray
+from msg_adapters.cdr import image_from_cdr
+from msg_adapters.detections import make_detections
+rclpy.init()
+node = rclpy.create_node("echo")
+pub = node.create_publisher(Detection2DArray, "detections", 10)
+node.create_subscription(Image, "image", lambda raw: pub.publish(make_detections(image_from_cdr(raw).header, None)),
+                         QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE), raw=True)
+node.get_logger().info("echo ready")
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+    pass
+"""
+
+
+def transport_floor(frames: list[np.ndarray], log: Path) -> list[float]:
+    """The same round trip through the smallest possible rclpy node (answer on receipt, no tracking)."""
+    reliable = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    with RosClient("bench_echo") as client:
+        camera = client.publisher(Image, "image", reliable)
+        detections = client.collect(Detection2DArray, "detections", 10, maxlen=100)
+        with NodeProcess(["-c", ECHO], log) as echo:
+            echo.wait_for_log("echo ready", timeout=120)
+            client.wait_for_subscribers(camera)
+            client.wait_for_publishers("detections")
+            times = []
+            for msg in (rgb_to_image(f, make_header(0, "camera")) for f in frames):
+                msg.header = make_header(time.time_ns(), "camera")
+                stamp = stamp_ns(msg.header)
+                camera.publish(msg)
+                out = detections.wait_for(lambda m: stamp_ns(m.header) == stamp, 60, what="echo")
+                times.append((next(t for t, m in detections.timed if m is out) - stamp) / 1e6)
+    return times[3:]
+
+
 def stage_means(messages: list[DiagnosticArray]) -> dict[str, float]:
     """The node's own per-stage worker timings, averaged over its diagnostics windows."""
     sums: dict[str, list[float]] = {}
@@ -148,6 +190,8 @@ def main() -> int:
           f"device {args.device}; {os.cpu_count()} CPUs; load {os.getloadavg()[0]:.1f}")
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
+        floor = transport_floor(frames, Path(tmp) / "echo.log")
+        print(f"\n[transport] image out, empty Detection2DArray back, no work   {summary(floor)}")
         for preset in args.presets:
             checkpoint = checkpoint_for(preset, Path(tmp))
             config = TrackerConfig(checkpoint=checkpoint, device=args.device, score_threshold=0.0)
