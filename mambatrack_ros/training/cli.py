@@ -87,6 +87,7 @@ def parser() -> argparse.ArgumentParser:
     exp.add_argument("--preset", default="", help="refuse a checkpoint of another preset")
     exp.add_argument("--card", default="", help="JSON file of facts (data, steps, metrics) stored as 'card'")
     exp.add_argument("--enhancer", default="", help="take the enhancer (mlle.*) from this stage-1 checkpoint")
+    exp.add_argument("--half", action="store_true", help="store weights as fp16 (half the file; loaded as fp32)")
     return ap
 
 
@@ -190,7 +191,7 @@ def export(args: argparse.Namespace) -> Path:
         extra["card"] = json.loads(Path(args.card).read_text())
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(out, model, extra=extra)
+    save_checkpoint(out, model, extra=extra, half=args.half)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB) from {args.checkpoint}")
     return out
 
