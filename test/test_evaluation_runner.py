@@ -132,3 +132,28 @@ def test_end_to_end_shared_tracking_with_nanotrack(shared_data: Path, tmp_path: 
     centre_err = np.linalg.norm((boxes[:, :2] + boxes[:, 2:] / 2) - (gt[:, :2] + gt[:, 2:] / 2), axis=1)
     assert centre_err.max() < 20, centre_err  # a real tracker follows the pedestrian for 12 frames
     assert os.path.getsize(out / "report" / "tracking-first12" / "precision.png") > 1000
+
+
+def test_resume_refuses_results_of_other_weights(dataset: Path, tmp_path: Path) -> None:
+    seqs = load_dataset(dataset)[:1]
+    out = tmp_path / "results"
+    run_tracker(parse_tracker_spec("mil"), seqs, out, RunOptions(max_frames=2), progress=False)
+    run_json = out / "MIL" / "run.json"
+    assert '"kind": "mil"' in run_json.read_text()
+    run_json.write_text(run_json.read_text().replace('"opencv": "', '"opencv": "0.0-'))
+    with pytest.raises(ValueError, match="holds results of a different MIL \\(differs in opencv\\)"):
+        run_tracker(parse_tracker_spec("mil"), seqs, out, RunOptions(max_frames=2), progress=False)
+
+
+def test_fingerprint_follows_the_checkpoint_bytes(tmp_path: Path) -> None:
+    from mambatrack_ros.evaluation.trackers import fingerprint
+
+    ckpt = tmp_path / "mine.pt"
+    ckpt.write_bytes(b"weights v1")
+    spec = parse_tracker_spec(f"mambatrack:{ckpt},enhance=never")
+    first = fingerprint(spec)
+    assert first["enhance"] == "never" and len(first["checkpoint_sha256"]) == 64
+    ckpt.write_bytes(b"weights v2")
+    assert fingerprint(spec)["checkpoint_sha256"] != first["checkpoint_sha256"]
+    with pytest.raises(FileNotFoundError, match="checkpoint .*nope.pt.* not found"):
+        fingerprint(parse_tracker_spec(f"mambatrack:{tmp_path / 'nope.pt'}"))

@@ -4,12 +4,15 @@ Files follow the MMOT / got10k layout so other toolkits read them and theirs are
 ``<results>/<tracker>/<seq>.txt`` (comma-separated x,y,w,h, ``%.3f``, one row per frame) and
 ``<results>/<tracker>/times/<seq>_time.txt`` (seconds per frame). Each file is written to a temporary name
 and renamed, so a file that exists is complete: an interrupted run resumes by skipping those.
+``<results>/<tracker>/run.json`` records the tracker's identity (checkpoint hash, options): resuming with
+different weights under the same name is refused rather than mixing results.
 
 The darkened-day protocol renders frame ``i`` of sequence ``s`` with ``SequenceDarkener(sequence_seed(seed,
 s))(frame, i)``: one night look per sequence and fresh noise per frame, identical on every run and process.
 """
 from __future__ import annotations
 
+import json
 import logging
 import os
 import queue
@@ -26,7 +29,7 @@ import numpy as np
 
 from mambatrack_ros.datasets.darken import DarkenConfig, SequenceDarkener
 from mambatrack_ros.datasets.sequences import Sequence, read_boxes
-from mambatrack_ros.evaluation.trackers import SequenceTracker, TrackerSpec, build_tracker
+from mambatrack_ros.evaluation.trackers import SequenceTracker, TrackerSpec, build_tracker, fingerprint
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +72,22 @@ def is_done(results_dir: Path, tracker: str, seq: Sequence, options: RunOptions)
     except ValueError:
         log.warning("%s is malformed; it will be run again", path)
         return False
+
+
+def claim_results(results_dir: Path, spec: TrackerSpec) -> None:
+    """Record which tracker (weights included) owns ``<results>/<name>``; refuse to resume another's."""
+    path = Path(results_dir) / spec.name / "run.json"
+    mine = fingerprint(spec)
+    if path.is_file():
+        theirs = json.loads(path.read_text())
+        if theirs != mine:
+            changed = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            raise ValueError(f"{path.parent} holds results of a different {spec.name} (differs in "
+                             f"{', '.join(changed)}); give this run another name (,name=LABEL) or remove "
+                             "that folder")
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(mine, indent=1) + "\n")
 
 
 def track_sequence(tracker: SequenceTracker, seq: Sequence, options: RunOptions,
@@ -184,6 +203,7 @@ def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path,
     """Track every sequence that has no complete result yet; returns the names that were run."""
     if not spec.runs:
         return []
+    claim_results(results_dir, spec)
     todo = [s for s in sequences if not is_done(results_dir, spec.name, s, options)]
     skipped = len(sequences) - len(todo)
     if skipped:

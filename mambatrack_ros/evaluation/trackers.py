@@ -16,6 +16,7 @@ Specs are frozen dataclasses of plain strings, so they pickle into ``--jobs`` wo
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import logging
 import os
 from dataclasses import dataclass
@@ -193,6 +194,29 @@ def build_tracker(spec: TrackerSpec) -> SequenceTracker:
     if spec.kind in _OPENCV_KINDS:
         return OpenCVTracker(spec)
     raise ValueError(f"tracker {spec.name!r} ({spec.kind}) has result files only; it cannot be run")
+
+
+def fingerprint(spec: TrackerSpec) -> dict[str, str]:
+    """What makes two runs of a tracker comparable: kind, options, and the exact weights or library.
+
+    Stored next to the results, so resuming with other weights under the same name is refused instead of
+    silently mixing old and new results.
+    """
+    out = {"kind": spec.kind, "enhance": spec.enhance, "language": str(spec.language)}
+    if spec.kind == "mambatrack":
+        from mambatrack_ros.model.checkpoint import resolve_checkpoint
+
+        path = resolve_checkpoint(spec.target or "tiny")
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
+        out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+    elif spec.kind == "nano":
+        out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
+                                            ).hexdigest()
+        out["opencv"] = cv2.__version__
+    else:
+        out["opencv"] = cv2.__version__
+    return out
 
 
 def check_available(spec: TrackerSpec) -> None:
