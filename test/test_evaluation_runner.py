@@ -157,3 +157,17 @@ def test_fingerprint_follows_the_checkpoint_bytes(tmp_path: Path) -> None:
     assert fingerprint(spec)["checkpoint_sha256"] != first["checkpoint_sha256"]
     with pytest.raises(FileNotFoundError, match="checkpoint .*nope.pt.* not found"):
         fingerprint(parse_tracker_spec(f"mambatrack:{tmp_path / 'nope.pt'}"))
+
+
+def test_progress_lines_when_not_a_terminal() -> None:
+    import io
+
+    from mambatrack_ros.evaluation.runner import Progress
+
+    stream = io.StringIO()
+    bar = Progress("MIL", total_frames=10, total_seqs=2, stream=stream)
+    bar.frame(5)
+    assert stream.getvalue() == ""  # no line per frame in a log
+    bar.sequence("boat1")
+    line = stream.getvalue()
+    assert line.startswith("[MIL] |###############...............| 1/2 seq 5/10 fr") and line.endswith("boat1\n")

@@ -161,13 +161,16 @@ def _run_job(spec: TrackerSpec, seq: Sequence, options: RunOptions, results_dir:
     return seq.name, len(boxes), time.perf_counter() - start
 
 
+_LOG_EVERY_S = 30.0
+
+
 class Progress:
-    """A one-line progress bar on stderr (a line per sequence when stderr is not a terminal)."""
+    """A one-line progress bar on stderr; when stderr is not a terminal, a line per sequence and every 30 s."""
 
     def __init__(self, label: str, total_frames: int, total_seqs: int, stream: TextIO | None = sys.stderr) -> None:
         self.label, self.total, self.total_seqs, self.stream = label, max(total_frames, 1), total_seqs, stream
         self.frames = self.seqs = 0
-        self.start = time.perf_counter()
+        self.start = self.last_line = time.perf_counter()
         self.tty = stream is not None and stream.isatty()
 
     def _line(self, last: str = "") -> str:
@@ -184,6 +187,10 @@ class Progress:
         if self.tty:
             self.stream.write("\r" + self._line())
             self.stream.flush()
+        elif self.stream is not None and time.perf_counter() - self.last_line > _LOG_EVERY_S:
+            self.stream.write(self._line() + "\n")  # logs and CI: a line now and then, not per frame
+            self.stream.flush()
+            self.last_line = time.perf_counter()
 
     def sequence(self, name: str) -> None:
         self.seqs += 1
