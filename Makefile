@@ -43,8 +43,6 @@ test: venv
 	$(VENV)/bin/pytest $(PYTEST_ARGS)
 
 demo: venv
-	@$(VPY) -c "import importlib.util as u, sys; sys.exit(u.find_spec('mambatrack_ros.bag.demo') is None)" || \
-	  { echo "make demo: mambatrack_ros.bag.demo is not in this checkout yet (issue 5), nothing to run" >&2; exit 1; }
 	$(VENV)/bin/mambatrack-demo $(DEMO_ARGS)
 
 venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs $(STAMPS)/fast_scan
@@ -67,9 +65,9 @@ $(STAMPS)/vision_msgs: $(VISION_MSGS_SRC) $(STAMPS)/deps
 	PYTHON=$(VPY) tools/build_vision_msgs.sh $(if $(wildcard $@),--rebuild)
 	@touch $@
 
-# Pre-builds the JIT selective-scan kernel once, where the model offers build_fast_scan().
+# Pre-builds the JIT selective-scan kernel once per change of its sources (cached per machine).
 $(STAMPS)/fast_scan: $(FAST_SCAN_SRC) $(STAMPS)/package
-	$(VPY) -c "from mambatrack_ros.model import selective_scan as s; b = getattr(s, 'build_fast_scan', None); b and b()"
+	$(VPY) -c "from mambatrack_ros.model.selective_scan import build_fast_scan; build_fast_scan()"
 	@touch $@
 
 shm-clean:
