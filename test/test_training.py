@@ -19,7 +19,7 @@ import torch
 from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
-from mambatrack_ros.training.runtime import Dist, Stage, TrainConfig, param_groups, run
+from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, param_groups, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
 from mambatrack_ros.training.sources import Clip, ClipSource
 from mambatrack_ros.training.tracker_stage import TrackerObjective
@@ -176,3 +176,32 @@ def test_two_process_ddp_smoke_on_cpu_gloo(tmp_path):
     assert "world 2" in proc.stdout + proc.stderr
     state = read_checkpoint(out / "last.pt")["training"]
     assert state["step"] == 2 and state["config"]["batch_size"] == 2
+
+
+def test_sigterm_saves_at_a_step_boundary_and_resumes(tmp_path):
+    import signal
+
+    class StopAfter(torch.utils.data.Dataset):
+        """Pairs, but the third batch's first item sends this process SIGTERM (a preemption)."""
+
+        def __init__(self):
+            self.inner = pairs()
+
+        def __len__(self):
+            return len(self.inner)
+
+        def __getitem__(self, i):
+            if i == 4:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return self.inner[i]
+
+    def build(resumed, d):
+        m = resumed if resumed is not None else small_model()
+        return Stage(m, TrackerObjective(m), StopAfter())
+
+    with pytest.raises(Interrupted, match="SIGTERM"):
+        run(_cfg(tmp_path, 5), build)
+    saved = read_checkpoint(tmp_path / "run" / "last.pt")["training"]
+    assert saved["step"] == 3
+    assert all(s["step"] == 3 for s in saved["optimizer"]["state"].values())
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL

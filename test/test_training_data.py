@@ -151,3 +151,15 @@ def test_enhancer_steps_lower_l1_and_scores_compare_to_gamma(tmp_path):
     scores = image_scores(held_out_pairs(data, 2, size=32), lambda ims: enhance_uint8(model, ims, "cpu"))
     assert {"psnr_enhancer", "psnr_gamma", "psnr_input", "ssim_enhancer"} <= scores.keys()
     assert scores["psnr_gamma"] > scores["psnr_input"]
+
+
+def test_enhancer_contact_sheet_has_three_views_per_photo():
+    from mambatrack_ros.training.enhancer_stage import contact_sheet
+
+    torch.manual_seed(0)
+    model = build_model(get_preset("tiny"))
+    rng = np.random.default_rng(3)
+    photos = [rng.integers(0, 40, (90, 120, 3), dtype=np.uint8) for _ in range(2)]
+    sheet, stats = contact_sheet(model, photos, width=64)
+    assert sheet.shape[1] == 3 * 64 and sheet.shape[0] >= 2 * 48
+    assert stats[0]["brightness_gamma"] > stats[0]["brightness_input"]

@@ -21,7 +21,7 @@ from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
 from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
     enhance_uint8, held_out_pairs, image_scores
-from mambatrack_ros.training.runtime import Dist, Stage, TrainConfig, run
+from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
 from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2
@@ -63,6 +63,8 @@ def parser() -> argparse.ArgumentParser:
     _common(enh, "enhancer")
     enh.add_argument("--crop", type=int, default=128, help="training crop side")
     enh.add_argument("--val-pairs", type=int, default=48, help="held-out pairs scored by PSNR / SSIM")
+    enh.add_argument("--mild-prob", type=float, default=0.2,
+                     help="share of barely darkened pairs (keeps well-lit regions unchanged)")
     trk = sub.add_parser("tracker", help="stage 2: the tracker (L1 5, GIoU 2, focal 1.5)")
     _common(trk, "tracker")
     trk.add_argument("--dark-prob", type=float, default=0.5, help="share of daylight pairs darkened")
@@ -74,6 +76,11 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences (0: all)")
     trk.add_argument("--val-enhance", default="never", choices=("auto", "always", "never"),
                      help="the tracker's enhance_mode during validation")
+    sheet = sub.add_parser("sheet", help="enhancer contact sheet on unpaired low-light photos")
+    sheet.add_argument("checkpoint")
+    sheet.add_argument("images", help="a folder of low-light photos (searched recursively)")
+    sheet.add_argument("--out", default="enhancer_sheet.png")
+    sheet.add_argument("--count", type=int, default=8, help="photos on the sheet (evenly spread)")
     ren = sub.add_parser("render", help="render generated night flights once into a cache folder")
     ren.add_argument("out", help="cache folder (<seed>.npy + <seed>.json)")
     ren.add_argument("--seeds", default="1000:1066", help="FIRST:END (end excluded)")
@@ -137,7 +144,8 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
         model.requires_grad_(False)
         model.mlle.requires_grad_(True)
         validate = (lambda m: image_scores(pairs, lambda ims: enhance_uint8(m, ims, d.device))) if pairs else None
-        return Stage(model, EnhancerObjective(model), EnhancerPairs(train, size=args.crop, seed=cfg.seed),
+        pairs_ds = EnhancerPairs(train, size=args.crop, seed=cfg.seed, mild_prob=args.mild_prob)
+        return Stage(model, EnhancerObjective(model), pairs_ds,
                      validate, "psnr_enhancer")
     return build
 
@@ -208,12 +216,27 @@ def render(args: argparse.Namespace) -> None:
         print(f"wrote {len(export_sequences(args.out, args.export))} sequences under {args.export}")
 
 
+def sheet(args: argparse.Namespace) -> None:
+    import cv2
+    import numpy as np
+
+    from mambatrack_ros.training.enhancer_stage import contact_sheet
+    from mambatrack_ros.training.sources import read_rgb
+
+    files = data_spec.image_files(args.images)
+    picked = [files[i] for i in np.linspace(0, len(files) - 1, min(args.count, len(files))).round().astype(int)]
+    image, stats = contact_sheet(load_checkpoint(args.checkpoint), [read_rgb(p) for p in picked])
+    cv2.imwrite(args.out, cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    means = {k: round(float(np.mean([s[k] for s in stats])), 1) for k in stats[0]}
+    print(f"wrote {args.out} ({len(picked)} photos); mean over them: {json.dumps(means)}")
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = parser().parse_args(argv)
     try:
-        if args.command in ("export", "render"):
-            (export if args.command == "export" else render)(args)
+        if args.command in ("export", "render", "sheet"):
+            {"export": export, "render": render, "sheet": sheet}[args.command](args)
             return 0
         cfg = _config(args)
         build = enhancer_stage(args, cfg) if args.command == "enhancer" else tracker_stage(args, cfg)
@@ -221,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ValueError, FileNotFoundError) as exc:
         print(f"mambatrack-train: error: {exc}", file=sys.stderr)
         return 2
+    except Interrupted as exc:
+        print(f"mambatrack-train: stopped by {exc}; resume with --resume auto", file=sys.stderr)
+        return 130
     print(f"done: {final}")
     return 0
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
@@ -40,8 +41,6 @@ def random_crop_pair(low: np.ndarray, normal: np.ndarray, rng: np.random.Generat
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The same square region of both images (side 0.5x-2x `size`, resized to `size`), so the enhancer
     sees objects at the scales tracker crops show them."""
-    import cv2
-
     h, w = low.shape[:2]
     side = int(min(h, w, max(16, size * np.exp(rng.uniform(np.log(0.5), np.log(2.0))))))
     y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
@@ -52,14 +51,21 @@ def random_crop_pair(low: np.ndarray, normal: np.ndarray, rng: np.random.Generat
     return out[0], out[1]
 
 
+MILD = DarkenConfig(exposure=(0.5, 1.0), gamma=(1.0, 1.1))
+"""Barely dark pairs: they teach the enhancer to leave well-lit content (lamps, headlights, sky) alone
+instead of over-amplifying it into clipped, colour-shifted highlights."""
+
+
 class EnhancerPairs(Dataset):
-    """Item `i` (fixed by (seed, i)): a (low, normal) crop pair, darkened-day or captured."""
+    """Item `i` (fixed by (seed, i)): a (low, normal) crop pair, darkened-day or captured; a `mild_prob`
+    share of the darkened pairs uses the `MILD` look."""
 
     def __init__(self, data: EnhancerData, size: int = 128, length: int = 10**9, seed: int = 0,
-                 darken_cfg: DarkenConfig = DarkenConfig()):
+                 darken_cfg: DarkenConfig = DarkenConfig(), mild_prob: float = 0.0):
         if not data.day and not data.captured:
             raise ValueError("EnhancerPairs: no daylight images and no captured pairs given")
         self.data, self.size, self.length, self.seed, self.darken_cfg = data, size, length, seed, darken_cfg
+        self.mild_prob = mild_prob
 
     def __len__(self) -> int:
         return self.length
@@ -71,7 +77,8 @@ class EnhancerPairs(Dataset):
         if k < n_day:
             normal = _load(self.data.day[k])
             low, normal = random_crop_pair(normal, normal, rng, self.size)
-            low = darken(low, rng, self.darken_cfg)
+            mild = self.mild_prob > 0 and rng.random() < self.mild_prob
+            low = darken(low, rng, MILD if mild else self.darken_cfg)
         else:
             low_ref, normal_ref = self.data.captured[k - n_day]
             low, normal = random_crop_pair(_load(low_ref), _load(normal_ref), rng, self.size)
@@ -120,3 +127,25 @@ def image_scores(pairs: list[tuple[np.ndarray, np.ndarray]], enhance: Callable[[
         scores[f"psnr_{name}"] = float(np.mean([psnr(p, n) for p, n in zip(preds, normals)]))
         scores[f"ssim_{name}"] = float(np.mean([ssim(p, n) for p, n in zip(preds, normals)]))
     return scores
+
+
+def contact_sheet(model: MambaTrack, images: list[np.ndarray], device: torch.device | str = "cpu",
+                  width: int = 320) -> tuple[np.ndarray, list[dict[str, float]]]:
+    """Rows of input | gamma correction | enhancer for unpaired low-light photos (RGB uint8), plus each
+    image's no-reference figures: mean brightness and RMS contrast (0-255) of the three."""
+    rows, stats = [], []
+    for image in images:
+        h = max(4, int(round(image.shape[0] * width / image.shape[1] / 4)) * 4)
+        small = cv2.resize(image, (width, h), interpolation=cv2.INTER_AREA)
+        [enhanced] = enhance_uint8(model, [small], torch.device(device))
+        views = [small, gamma_correct(small), enhanced]
+        stats.append({f"{k}_{name}": float(f(v)) for name, v in zip(("input", "gamma", "enhancer"), views)
+                      for k, f in (("brightness", np.mean), ("contrast", lambda x: cv2.cvtColor(
+                          x, cv2.COLOR_RGB2GRAY).std()))})
+        rows.append(np.concatenate(views, axis=1))
+    sheet = np.concatenate([cv2.copyMakeBorder(r, 0, 4, 0, 0, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+                            for r in rows], axis=0)
+    for i, label in enumerate(("input", "gamma correction", "MLLE")):
+        cv2.putText(sheet, label, (i * width + 6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 0), 1,
+                    cv2.LINE_AA)
+    return sheet, stats

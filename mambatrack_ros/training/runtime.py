@@ -11,6 +11,8 @@ import json
 import logging
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -152,6 +154,21 @@ def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> t
     return model, state
 
 
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM (a scheduler's preemption): the run saved `last.pt` at a step boundary and stopped."""
+
+
+class _StopFlag:
+    """Signal handlers only raise this flag; the loop stops between steps, so the saved step count and the
+    optimiser state always agree."""
+
+    def __init__(self) -> None:
+        self.signal = ""
+
+    def __call__(self, signum: int, frame: Any) -> None:
+        self.signal = signal.Signals(signum).name
+
+
 def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage], resume: str = "") -> Path:
     """Train until `cfg.steps`; returns the path of the final checkpoint (`last.pt` under `cfg.out`)."""
     if cfg.threads:
@@ -215,38 +232,52 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     stage.model.train()
     t_start, t_ckpt, t_log = time.monotonic(), time.monotonic(), time.monotonic()
     window: dict[str, float] = {}
-    while step < cfg.steps:
-        batch = next(batches)
-        with torch.autocast(device_type=d.device.type, dtype=torch.float16, enabled=use_amp):
-            loss, stats = module(batch)
-        opt.zero_grad(set_to_none=True)
-        scaler.scale(loss).backward()
-        scaler.unscale_(opt)
-        grad_norm = float(torch.nn.utils.clip_grad_norm_(stage.module.parameters(), cfg.grad_clip))
-        scaler.step(opt)
-        scaler.update()
-        sched.step()
-        step += 1
-        stats = {**stats, "grad_norm": grad_norm}
-        for k, v in stats.items():
-            window[k] = window.get(k, 0.0) + float(v)
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
-            mean = {k: v / n for k, v in window.items()}
-            history["train"].append({"step": step, **mean})
-            window = {}
-            now = time.monotonic()
-            if d.main:
-                rate = n * cfg.batch_size / max(now - t_log, 1e-9)
-                eta = (cfg.steps - step) * (now - t_start) / max(step - (state.get("step", 0)), 1)
-                print(f"[{cfg.stage}] step {step}/{cfg.steps} " + " ".join(f"{k} {v:.4f}" for k, v in mean.items())
-                      + f" lr {sched.get_last_lr()[0]:.2e} {rate:.1f} pairs/s eta {eta / 60:.1f} min", flush=True)
-            t_log = now
-        if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
-            validate()
-        if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
-            save("last.pt")
-            t_ckpt = time.monotonic()
+    stop = _StopFlag()
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while step < cfg.steps:
+            if stop.signal:
+                if d.main:
+                    log.warning("%s at step %d: saved %s; continue with --resume", stop.signal, step,
+                                save("last.pt"))
+                teardown_distributed()
+                raise Interrupted(stop.signal)
+            batch = next(batches)
+            with torch.autocast(device_type=d.device.type, dtype=torch.float16, enabled=use_amp):
+                loss, stats = module(batch)
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(opt)
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(stage.module.parameters(), cfg.grad_clip))
+            scaler.step(opt)
+            scaler.update()
+            sched.step()
+            step += 1
+            stats = {**stats, "grad_norm": grad_norm}
+            for k, v in stats.items():
+                window[k] = window.get(k, 0.0) + float(v)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
+                mean = {k: v / n for k, v in window.items()}
+                history["train"].append({"step": step, **mean})
+                window = {}
+                now = time.monotonic()
+                if d.main:
+                    rate = n * cfg.batch_size / max(now - t_log, 1e-9)
+                    eta = (cfg.steps - step) * (now - t_start) / max(step - (state.get("step", 0)), 1)
+                    print(f"[{cfg.stage}] step {step}/{cfg.steps} " + " ".join(f"{k} {v:.4f}" for k, v in mean.items())
+                          + f" lr {sched.get_last_lr()[0]:.2e} {rate:.1f} pairs/s eta {eta / 60:.1f} min", flush=True)
+                t_log = now
+            if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
+                validate()
+            if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
+                save("last.pt")
+                t_ckpt = time.monotonic()
+    finally:
+        if threading.current_thread() is threading.main_thread():
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
     validate()
     final = save("last.pt")
     if d.main:
