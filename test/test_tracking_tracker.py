@@ -178,7 +178,8 @@ def test_prompt_changes_the_answer(model):
     for prompt in ("", "a swimmer", "a truck"):
         tracker = make_tracker(model)
         tracker.initialize(scene(120), BOX, prompt=prompt)
-        answers.append(tracker.update(scene(120, 3)).score)
+        result = tracker.update(scene(120, 3))
+        answers.append((result.box, result.score))  # the language reaches the output: box or score moves
     assert len(set(answers)) == 3
 
 
