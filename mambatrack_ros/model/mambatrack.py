@@ -30,6 +30,7 @@ class MambaTrack(nn.Module):
         super().__init__()
         self.config = config
         self.tokenizer = make_tokenizer(config.tokenizer, config.tokenizer_path, config.lm_vocab)
+        self._truncated: set[str] = set()  # prompts already warned about: training re-tokenizes every batch
         self.mlle = MLLE(config)
         self.backbone = VisionMambaEncoder(config)
         self.language = LanguageEncoder(config)
@@ -46,7 +47,12 @@ class MambaTrack(nn.Module):
         for text in prompts:
             ids = self.tokenizer.encode(text)
             if len(ids) > limit:
-                log.warning("prompt has %d tokens, keeping the first max_prompt_tokens=%d", len(ids), limit)
+                if text not in self._truncated:
+                    if len(self._truncated) >= 256:
+                        self._truncated.clear()
+                    self._truncated.add(text)
+                    log.warning("prompt has %d tokens, keeping the first max_prompt_tokens=%d: %.60r",
+                                len(ids), limit, text)
                 ids = ids[:limit]
             encoded.append(ids)
         width = max([len(ids) for ids in encoded] + [0])
