@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from builtin_interfaces.msg import Time
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
 
 from .errors import MessageFieldError
@@ -32,3 +33,18 @@ def stamp_ns(header_or_stamp: Header | Time) -> int:
 def copy_header(header: Header) -> Header:
     """An independent copy, so a published header cannot change under a later writer."""
     return Header(stamp=Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec), frame_id=header.frame_id)
+
+
+def header_of(msg) -> Header:
+    """The header of any stamped message (or of a msg_adapters.cdr view of one)."""
+    return msg.header
+
+
+def message_stamp_ns(msg) -> int:
+    """ROS time of a stamped message, in nanoseconds."""
+    return stamp_ns(msg.header)
+
+
+def make_clock(stamp_ns: int) -> Clock:
+    """A rosgraph_msgs/Clock for /clock, as a bag player publishes it for use_sim_time."""
+    return Clock(clock=stamp_to_time(stamp_ns))

@@ -138,7 +138,7 @@ def run_live(bag: Path, out_bag: Path, rate: float, node: NodeChild, ready_timeo
 
     from mambatrack_ros.bag.play import BagPlayer
     from mambatrack_ros.bag.record import BagRecorder
-    from msg_adapters import stamp_ns
+    from msg_adapters import message_stamp_ns
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -152,7 +152,7 @@ def run_live(bag: Path, out_bag: Path, rate: float, node: NodeChild, ready_timeo
 
     def on_message(topic: str, _record_ns: int, raw: bytes) -> None:
         if topic == T.DETECTIONS:
-            seen.add(stamp_ns(deserialize_message(raw, Detection2DArray).header))
+            seen.add(message_stamp_ns(deserialize_message(raw, Detection2DArray)))
 
     reader = BagReader(bag)
     recorder = None
@@ -205,7 +205,7 @@ def _wait(predicate, timeout: float, what: str | None) -> bool:
 
 def collect(bag: Path, out_bag: Path, published: dict[int, int]) -> tuple[list[SheetFrame], dict]:
     """Frames with their truth and outputs, and the measured figures."""
-    from msg_adapters import frame_of, stamp_ns
+    from msg_adapters import frame_of, message_stamp_ns
     from msg_adapters.detections import detection_to_track, detections_to_tracks
 
     boxes: dict[int, tuple | None] = {}
@@ -218,7 +218,7 @@ def collect(bag: Path, out_bag: Path, published: dict[int, int]) -> tuple[list[S
         for m in r.messages():
             msg = r.decode(m)
             if m.topic == T.DETECTIONS:
-                stamp = stamp_ns(msg.header)
+                stamp = message_stamp_ns(msg)
                 tracks = detections_to_tracks(msg)
                 boxes[stamp] = tracks[0].box if tracks else None
                 if tracks:
@@ -227,15 +227,15 @@ def collect(bag: Path, out_bag: Path, published: dict[int, int]) -> tuple[list[S
                     latency_ms.append((m.stamp_ns - published[stamp]) / 1e6)
                 received.append(m.stamp_ns)
             elif m.topic == T.ENHANCED:
-                enhanced[stamp_ns(msg.header)] = frame_of(msg)
+                enhanced[message_stamp_ns(msg)] = frame_of(msg)
     items: list[SheetFrame] = []
     with BagReader(bag) as r:
         for m in r.messages([T.GROUNDTRUTH]):
             det = r.decode(m)
-            truth[stamp_ns(det.header)] = detection_to_track(det).box
+            truth[message_stamp_ns(det)] = detection_to_track(det).box
         for i, m in enumerate(r.messages([T.IMAGE])):
             image = r.decode(m)
-            stamp = stamp_ns(image.header)
+            stamp = message_stamp_ns(image)
             items.append(SheetFrame(i, frame_of(image), truth.get(stamp), boxes.get(stamp), scores.get(stamp),
                                     enhanced.get(stamp), stamp in boxes))
     processed = {s: b for s, b in boxes.items() if s in published}

@@ -25,7 +25,7 @@ from rosgraph_msgs.msg import Clock
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, message_class
-from msg_adapters import stamp_to_time
+from msg_adapters import make_clock
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +99,7 @@ class BagPlayer:
 
     def _publish_clock(self, bag_ns: int) -> None:
         if self._clock_pub is not None:
-            self._clock_pub.publish(Clock(clock=stamp_to_time(bag_ns)))
+            self._clock_pub.publish(make_clock(bag_ns))
 
     def play(self, on_publish: Callable[[BagMessage, int], None] | None = None) -> PlayStats:
         stats = PlayStats(published={t: 0 for t in self.topics})

@@ -26,7 +26,7 @@ from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.evaluation.metrics import OPEScores, ope_scores
 from mambatrack_ros.node.pipeline import InputError, TrackingPipeline
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
-from msg_adapters import ImageFormatError, MessageFieldError, roi_to_box, stamp_ns, string_text
+from msg_adapters import ImageFormatError, MessageFieldError, message_stamp_ns, roi_to_box, string_text
 from msg_adapters.detections import detection_to_track, detections_to_tracks
 
 log = logging.getLogger(__name__)
@@ -217,12 +217,12 @@ def read_groundtruth(reader: BagReader, topic: str) -> dict[int, Box]:
     out: dict[int, Box] = {}
     for msg in reader.messages([topic]):
         det = reader.decode(msg)
-        out[stamp_ns(det.header)] = detection_to_track(det).box
+        out[message_stamp_ns(det)] = detection_to_track(det).box
     return out
 
 
 def _start_from_groundtruth(pipeline: TrackingPipeline, groundtruth: dict[int, Box], image: object) -> bool:
-    box = groundtruth.get(stamp_ns(image.header))
+    box = groundtruth.get(message_stamp_ns(image))
     if box is None:
         return False
     log.info("no ROI in the bag: starting from the ground truth %s", tuple(round(v, 1) for v in box))
@@ -233,7 +233,7 @@ def _start_from_groundtruth(pipeline: TrackingPipeline, groundtruth: dict[int, B
 def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: BagWriter | None,
              summary: ReplaySummary, want_enhanced: bool, want_debug: bool,
              on_frame: Callable[[int, object], None] | None) -> None:
-    stamp = stamp_ns(image.header)
+    stamp = message_stamp_ns(image)
     try:
         out = pipeline.process(image, want_enhanced=want_enhanced, want_debug=want_debug)
     except ImageFormatError as err:

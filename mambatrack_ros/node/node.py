@@ -36,7 +36,7 @@ from mambatrack_ros.node.qos import (
 )
 from mambatrack_ros.node.stats import NodeStats
 from mambatrack_ros.tracking.tracker import TrackState
-from msg_adapters import ImageFormatError, MessageFieldError, roi_to_box, string_text
+from msg_adapters import ImageFormatError, MessageFieldError, answer, requested_flag, roi_to_box, string_text
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.diagnostics import make_diagnostics
 
@@ -169,16 +169,15 @@ class MambaTrackNode(Node):
             self._warn(f"init_roi topic: {err}; the track goes on unchanged")
 
     def _on_enable(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
-        result = self.set_parameters([Parameter("enabled", value=bool(request.data))])[0]
-        response.success = result.successful
-        response.message = ("enabled" if request.data else "disabled") if result.successful else result.reason
-        return response
+        flag = requested_flag(request)
+        result = self.set_parameters([Parameter("enabled", value=flag)])[0]
+        return answer(response, result.successful,
+                      ("enabled" if flag else "disabled") if result.successful else result.reason)
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self._mailbox.post_reset()
-        response.success, response.message = True, "reset: idle until the next init_roi"
         self.get_logger().info("reset requested: tracking stops until the next init_roi")
-        return response
+        return answer(response, True, "reset: idle until the next init_roi")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection."""

@@ -17,7 +17,7 @@ from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.node.overlay import draw_overlay
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
-from msg_adapters import frame_of, rgb_to_image, stamp_ns
+from msg_adapters import frame_of, header_of, rgb_to_image, stamp_ns
 from msg_adapters.cdr import CompressedImageView, ImageView
 from msg_adapters.detections import make_detections
 
@@ -146,7 +146,7 @@ class TrackingPipeline:
         t1 = time.perf_counter()
         result, started = self._track(frame, want_enhanced)
         t2 = time.perf_counter()
-        header = image_msg.header
+        header = header_of(image_msg)
         showing = result is not None and result.state is TrackState.TRACKING
         detections = make_detections(header, result.box if showing else None,
                                      result.score if showing else 0.0, self.prompt, self.track_id)
