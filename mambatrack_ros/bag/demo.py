@@ -279,6 +279,8 @@ def summary_lines(figures: dict, trained: bool, checkpoint: str, fps: float, rat
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mambatrack_ros.tracking.tracker import TrackerConfig  # its defaults; torch loads only here
+
     d = NightFlightConfig()
     p = argparse.ArgumentParser(prog="mambatrack-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
@@ -289,9 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: real time)")
-    p.add_argument("--checkpoint", default="tiny")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--enhance-mode", default="auto", choices=("auto", "always", "never"))
+    p.add_argument("--checkpoint", default=TrackerConfig.checkpoint)
+    p.add_argument("--device", default=TrackerConfig.device)
+    p.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
     p.add_argument("--video", action="store_true", help="also write annotated.mp4")
     p.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for the node to start")
     p.add_argument("--drain-timeout", type=float, default=30.0,

@@ -282,9 +282,9 @@ def default_output(bag: Path) -> Path:
 
 def add_tracker_args(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("tracker")
-    g.add_argument("--checkpoint", default="tiny", help="preset name or checkpoint file (default: tiny)")
-    g.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    g.add_argument("--enhance-mode", default="auto", choices=("auto", "always", "never"))
+    g.add_argument("--checkpoint", default=TrackerConfig.checkpoint, help="preset name or checkpoint file (default: %(default)s)")
+    g.add_argument("--device", default=TrackerConfig.device, help="auto, cpu, cuda or cuda:N")
+    g.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
     g.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold)
     g.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames)
 

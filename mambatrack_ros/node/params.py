@@ -15,15 +15,16 @@ from mambatrack_ros.tracking.tracker import TrackerConfig
 
 Box = tuple[float, float, float, float]
 
+_TRACKER = TrackerConfig()  # the tracker's own defaults, so node and library cannot drift apart
 # name -> (default, description). Numbers accept ints and floats, so "threshold: 0" in YAML is fine.
 PARAMETERS: dict[str, tuple[Any, str]] = {
-    "checkpoint": ("tiny", "Checkpoint: a preset name (mambatrack_ros/weights/<name>.pt) or a file path."),
-    "preset": ("", "When set, the checkpoint must hold this preset (paper or tiny)."),
-    "device": ("auto", "auto (CUDA when present), cpu, cuda or cuda:N."),
-    "enhance_mode": ("auto", "Low-light enhancer: auto (when the search crop is dark), always or never."),
-    "enhance_threshold": (0.25, "Crop brightness in [0, 1] below which enhance_mode auto runs the enhancer."),
-    "score_threshold": (0.3, "Tracker confidence in [0, 1] below which a frame counts as a miss."),
-    "lost_frames": (5, "Consecutive misses after which the target is reported lost (>= 1)."),
+    "checkpoint": (_TRACKER.checkpoint, "Checkpoint: a preset name (mambatrack_ros/weights/<name>.pt) or a file path."),
+    "preset": (_TRACKER.preset, "When set, the checkpoint must hold this preset (paper or tiny)."),
+    "device": (_TRACKER.device, "auto (CUDA when present), cpu, cuda or cuda:N."),
+    "enhance_mode": (_TRACKER.enhance_mode, "Low-light enhancer: auto (when the search crop is dark), always or never."),
+    "enhance_threshold": (_TRACKER.enhance_threshold, "Crop brightness in [0, 1] below which enhance_mode auto runs the enhancer."),
+    "score_threshold": (_TRACKER.score_threshold, "Tracker confidence in [0, 1] below which a frame counts as a miss."),
+    "lost_frames": (_TRACKER.lost_frames, "Consecutive misses after which the target is reported lost (>= 1)."),
     "image_reliability": ("best_effort", "QoS reliability of image subscriptions: best_effort or reliable."),
     "subscribe_compressed": (False, "Also subscribe to image/compressed (sensor_msgs/CompressedImage)."),
     "initial_roi": ([0.0, 0.0, 0.0, 0.0], "x, y, w, h in pixels to start on the first frame; all zero = none."),
