@@ -7,10 +7,7 @@ with SIGINT. Nothing here mocks ROS: every message crosses the real middleware.
 """
 from __future__ import annotations
 
-import os
 import re
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -24,6 +21,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
+
+from mambatrack_ros.bag.child import LoggedChild
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -151,33 +150,18 @@ class RosClient:
             self.node.destroy_client(client)
 
 
-class NodeProcess:
+class NodeProcess(LoggedChild):
     """A Python child process (``sys.executable *args``) with stdout+stderr captured to ``log_path``."""
 
     def __init__(self, args: Sequence[str], log_path: Path, env: dict[str, str] | None = None,
                  cwd: Path = REPO) -> None:
-        self.log_path = Path(log_path)
-        self.log_path.parent.mkdir(parents=True, exist_ok=True)
-        full_env = dict(os.environ)
-        full_env.update({"PYTHONUNBUFFERED": "1", "RCUTILS_COLORIZED_OUTPUT": "0",
-                         "ROS_LOG_DIR": str(self.log_path.parent / "ros_log")})
-        full_env.update(env or {})
-        self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, *args], stdout=self._log, stderr=subprocess.STDOUT,
-                                     env=full_env, cwd=cwd)
+        super().__init__(args, log_path, env, cwd)
 
     def __enter__(self) -> NodeProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-    @property
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def log_text(self, start: int = 0) -> str:
-        return self.log_path.read_bytes()[start:].decode("utf-8", "replace")
 
     def mark(self) -> int:
         """An offset into the log; pass it to ``wait_for_log`` to look only at what comes after."""
@@ -205,18 +189,6 @@ class NodeProcess:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) * 1024
         raise AssertionError("VmRSS not found")
-
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
-        """Send ``sig`` and wait; escalate to SIGKILL after ``timeout`` (then the return code says so)."""
-        if self.running:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        self._log.close()
-        return self.proc.returncode
 
 
 def random_checkpoint(directory: Path, preset: str = "tiny", seed: int = 0) -> str:

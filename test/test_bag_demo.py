@@ -6,7 +6,7 @@ import pytest
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.contact_sheet import SheetFrame, box_iou, contact_sheet, write_video
-from mambatrack_ros.bag.demo import STAMP_FILE, demo_bag, summary_lines
+from mambatrack_ros.bag.demo import STAMP_FILE, demo_bag, demo_checkpoint, summary_lines
 from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig
 
@@ -46,11 +46,16 @@ def test_contact_sheet_and_video(tmp_path):
     assert video.stat().st_size > 0
 
 
-def test_summary_names_random_weights_and_reports_figures():
+def test_summary_reports_weights_and_figures():
     figures = {"frames_in_bag": 10, "frames_published": 10, "frames_processed": 7, "frames_dropped": 3,
                "frames_with_a_box": 6, "processing_rate_hz": 3.5,
                "latency_ms": {"mean": 120.0, "p50": 110.0, "p95": 200.0, "max": 250.0},
                "scores": {"auc": 0.5, "precision": 0.6, "norm_precision": 0.55}}
-    text = "\n".join(summary_lines(figures, False, "x.pt", 10.0, 1.0, "a car", 12.0))
-    assert "RANDOM WEIGHTS" in text and "7/10 frames" in text and "p95 200 ms" in text and "AUC 0.500" in text
-    assert "RANDOM" not in "\n".join(summary_lines(figures, True, "tiny", 10.0, 1.0, "a car", 12.0))
+    text = "\n".join(summary_lines(figures, "x.pt", 10.0, 1.0, "a car", 12.0))
+    assert "weights: x.pt" in text and "7/10 frames" in text and "p95 200 ms" in text and "AUC 0.500" in text
+
+
+def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(BagError, match="not found at"):
+        demo_checkpoint(str(tmp_path / "absent.pt"))
+    assert demo_checkpoint("tiny") == "tiny"  # the committed default weights

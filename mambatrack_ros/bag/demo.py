@@ -19,8 +19,6 @@ import json
 import os
 import random
 import shutil
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -32,6 +30,7 @@ import numpy as np
 
 from mambatrack_ros import __version__
 from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.child import LoggedChild
 from mambatrack_ros.bag.contact_sheet import SheetFrame, contact_sheet, save_png, write_video
 from mambatrack_ros.bag.convert import convert_synthetic
 from mambatrack_ros.bag.io import BagError, BagReader
@@ -39,6 +38,7 @@ from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.bag.replay import score
 from mambatrack_ros.model.checkpoint import resolve_checkpoint
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
+from mambatrack_ros.tracking.tracker import TrackerConfig
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 STAMP_FILE = "demo_bag.json"
@@ -70,61 +70,35 @@ def demo_bag(folder: Path, config: NightFlightConfig, seed: int) -> tuple[Path, 
     return bag, False
 
 
-def demo_checkpoint(name: str, out: Path) -> tuple[str, bool]:
-    """(checkpoint, trained): the requested weights, or — while no trained tiny weights are installed —
-    a random-weight tiny checkpoint, so the demo still runs end to end (its boxes then mean nothing)."""
-    if resolve_checkpoint(name).is_file():
-        return name, True
-    if name != "tiny":
-        raise BagError(f"checkpoint {name!r} not found at {resolve_checkpoint(name)}")
-    import torch
-
-    from mambatrack_ros.model.checkpoint import save_checkpoint
-    from mambatrack_ros.model.mambatrack import build_model
-    from mambatrack_ros.model.presets import get_preset
-
-    path = out / "tiny_random.pt"
+def demo_checkpoint(name: str) -> str:
+    """The weights to run: a preset name must resolve to a committed file, else a clear error (no silent fallback)."""
+    path = resolve_checkpoint(name)
     if not path.is_file():
-        torch.manual_seed(0)
-        save_checkpoint(path, build_model(get_preset("tiny")), half=True)
-    return str(path), False
+        raise BagError(f"checkpoint {name!r} not found at {path}: the demo runs the committed weights "
+                       "(mambatrack_ros/weights/tiny.pt) or a file given with --checkpoint")
+    return name
 
 
-class NodeChild:
+class NodeChild(LoggedChild):
     """``python -m mambatrack_ros.node`` with our remaps and parameters, its log in a file."""
 
     def __init__(self, log_path: Path, params: dict[str, str]) -> None:
-        self.log_path = log_path
-        args = [sys.executable, "-m", "mambatrack_ros.node", "--ros-args", "-r", f"image:={T.IMAGE}"]
+        args = ["-m", "mambatrack_ros.node", "--ros-args", "-r", f"image:={T.IMAGE}"]
         for key, value in params.items():
             args += ["-p", f"{key}:={value}"]
-        env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0",
-                   ROS_LOG_DIR=str(log_path.parent / "ros_log"))
-        self._log = open(log_path, "wb")
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env)
-
-    def log_text(self) -> str:
-        return self.log_path.read_text(errors="replace")
+        super().__init__(args, log_path)
 
     def wait_ready(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
         while "mambatrack ready" not in self.log_text():
-            if self.proc.poll() is not None:
+            if not self.running:
                 raise BagError(f"the node exited ({self.proc.returncode}) before it was ready:\n{self.log_text()[-3000:]}")
             if time.monotonic() > deadline:
                 raise BagError(f"the node was not ready after {timeout:.0f} s; see {self.log_path}")
             time.sleep(0.1)
 
     def stop(self, timeout: float = 20.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5.0)
-        self._log.close()
-        return self.proc.returncode
+        return super().stop(timeout=timeout)
 
 
 def run_live(bag: Path, out_bag: Path, rate: float, node: NodeChild, ready_timeout: float,
@@ -256,13 +230,12 @@ def collect(bag: Path, out_bag: Path, published: dict[int, int]) -> tuple[list[S
     return items, figures
 
 
-def summary_lines(figures: dict, trained: bool, checkpoint: str, fps: float, rate: float, prompt: str,
+def summary_lines(figures: dict, checkpoint: str, fps: float, rate: float, prompt: str,
                   seconds: float) -> list[str]:
     f = figures
     lines = [f"mambatrack demo: synthetic night flight, {f['frames_in_bag']} frames at {fps:g} fps, played at "
              f"rate {rate:g}; prompt {prompt!r}",
-             f"weights: {checkpoint}" + ("" if trained else "  (RANDOM WEIGHTS: no trained tiny.pt installed; "
-                                                            "the boxes mean nothing)"),
+             f"weights: {checkpoint}",
              f"node processed {f['frames_processed']}/{f['frames_published']} frames "
              f"({f['frames_dropped']} dropped: newest wins), {f['processing_rate_hz']:.1f} frames/s, "
              f"{f['frames_with_a_box']} with a target box"]
@@ -279,8 +252,6 @@ def summary_lines(figures: dict, trained: bool, checkpoint: str, fps: float, rat
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mambatrack_ros.tracking.tracker import TrackerConfig  # its defaults; torch loads only here
-
     d = NightFlightConfig()
     p = argparse.ArgumentParser(prog="mambatrack-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
@@ -312,10 +283,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    target=args.target)
         bag, reused = demo_bag(out / f"night_flight_seed{args.seed}", config, args.seed)
         print(f"{'reusing' if reused else 'generated'} the demo bag {bag}", flush=True)
-        checkpoint, trained = demo_checkpoint(args.checkpoint, out)
-        if not trained:
-            print("WARNING: no trained weights at mambatrack_ros/weights/tiny.pt: using random weights "
-                  f"({checkpoint}); the run shows the plumbing, not tracking quality", flush=True)
+        checkpoint = demo_checkpoint(args.checkpoint)
         out_bag = out / "output_bag"
         if out_bag.exists():
             shutil.rmtree(out_bag)
@@ -332,8 +300,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     scene = NightFlightScene(config, args.seed)  # geometry only: which frames have the target occluded
     occluded = [v < 0.5 for v in scene.visibility]
-    lines = summary_lines(figures, trained, checkpoint, args.fps, args.rate, scene.prompt, time.monotonic() - t0)
-    figures.update({"weights": checkpoint, "trained_weights": trained, "prompt": scene.prompt, "seed": args.seed,
+    lines = summary_lines(figures, checkpoint, args.fps, args.rate, scene.prompt, time.monotonic() - t0)
+    figures.update({"weights": checkpoint, "prompt": scene.prompt, "seed": args.seed,
                     "fps": args.fps, "rate": args.rate, "play_seconds": play_s})
     sheet = contact_sheet(items, args.fps, lines[:-1], occluded=occluded)
     paths = [save_png(out / "contact_sheet.png", sheet)]
