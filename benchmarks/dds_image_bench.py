@@ -3,8 +3,8 @@
 WHY: a 640x512 rgb8 frame (983 KB) does not fit Fast DDS's default 512 KiB shared-memory segment; this
 shows what the shipped profile changes (latency, frames lost) on the machine it runs on.
 
-    .venv/bin/python tools/dds_image_bench.py            # both configurations, one table
-    .venv/bin/python tools/dds_image_bench.py --qos reliable --frames 300 --rate 60
+    .venv/bin/python benchmarks/dds_image_bench.py            # both configurations, one table
+    .venv/bin/python benchmarks/dds_image_bench.py --qos reliable --frames 300 --rate 60
 
 Each configuration runs in fresh processes (the profile is read once, at DDS start-up), on loopback and a
 random ROS domain.
