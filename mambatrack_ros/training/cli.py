@@ -21,6 +21,7 @@ from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
 from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
     enhance_uint8, held_out_pairs, image_scores
+from mambatrack_ros.training.distill import FeatureDistillation, NanoTrackTeacher
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
@@ -70,6 +71,11 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--dark-prob", type=float, default=0.5, help="share of daylight pairs darkened")
     trk.add_argument("--enhance-prob", type=float, default=0.0,
                      help="share of night pairs passed through the frozen enhancer")
+    trk.add_argument("--distill", default="", metavar="DIR",
+                     help="NanoTrack v2 ONNX folder: distil its backbone features into the encoder (day crops only)")
+    trk.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    trk.add_argument("--distill-layer", type=int, default=-1,
+                     help="encoder layer (0-based) whose tokens are distilled; -1: the middle one")
     trk.add_argument("--val", action="append", default=[], metavar="PATH",
                      help="sequences to score OPE AUC on during training (synthetic cache or sequence folders)")
     trk.add_argument("--val-frames", type=int, default=0, help="score only the first N frames (0: all)")
@@ -105,7 +111,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        workers=args.workers, seed=args.seed, threads=args.threads, log_every=args.log_every,
                        ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,
                        dark_prob=getattr(args, "dark_prob", 0.0), enhance_prob=getattr(args, "enhance_prob", 0.0),
-                       val_every=args.val_every)
+                       distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
+                       distill_layer=getattr(args, "distill_layer", -1), val_every=args.val_every)
 
 
 def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
@@ -162,13 +169,21 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
     val_cfg = TrackerConfig(enhance_mode=args.val_enhance)
     pair_cfg = PairConfig(dark_prob=cfg.dark_prob)
 
+    teacher = NanoTrackTeacher(cfg.distill) if cfg.distill else None
+
     def build(resumed: nn.Module | None, d: Dist) -> Stage:
         model = _initial_model(cfg, resumed, d.device)
         model.requires_grad_(True)
         freeze_for_stage2(model)
         validate = (lambda m: validate_tracker(m, val_clips, args.val_frames, val_cfg)) if val_clips else None
-        return Stage(model, TrackerObjective(model, cfg.enhance_prob),
-                     PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed), validate, "auc")
+        distill = None
+        if teacher is not None:
+            depth = len(model.backbone.layers)
+            layer = depth // 2 - 1 if cfg.distill_layer < 0 else cfg.distill_layer
+            distill = FeatureDistillation(teacher, model.config.embed_dim, layer).to(d.device)
+        objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight)
+        return Stage(model, objective, PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed,
+                                                   keep_day=distill is not None), validate, "auc", aux=distill)
     return build
 
 

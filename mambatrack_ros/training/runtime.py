@@ -56,6 +56,9 @@ class TrainConfig:
     init: str = ""  # checkpoint to start from (weights only; e.g. the stage-1 enhancer)
     dark_prob: float = 0.5
     enhance_prob: float = 0.0  # stage 2: share of night crops passed through the frozen enhancer
+    distill: str = ""  # stage 2: NanoTrack ONNX folder of the feature-distillation teacher ("" = off)
+    distill_weight: float = 1.0
+    distill_layer: int = -1  # encoder layer whose tokens are distilled (-1: the middle one)
     val_every: int = 0  # steps between validations (0: only at the end)
 
     def to_dict(self) -> dict[str, Any]:
@@ -140,6 +143,7 @@ class Stage:
     dataset: Dataset
     validate: Callable[[nn.Module], dict[str, float]] | None = None
     select_metric: str = ""  # higher is better; the best checkpoint is kept as best.pt
+    aux: nn.Module | None = None  # trained alongside but not part of the model (a distillation head)
 
 
 def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[nn.Module, dict]:
@@ -200,6 +204,8 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
         sched.load_state_dict(state["scheduler"])
         scaler.load_state_dict(state["scaler"])
         step, history, best = state["step"], state["history"], state.get("best", -math.inf)
+        if stage.aux is not None and "aux" in state:
+            stage.aux.load_state_dict(state["aux"])
     per_rank = max(1, cfg.batch_size // d.world)
     loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(step, cfg.steps, per_rank, d.rank,
                         d.world), num_workers=cfg.workers)
@@ -211,7 +217,8 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
             save_checkpoint(path, stage.model, extra={"training": {
                 "config": cfg.to_dict(), "step": step, "optimizer": opt.state_dict(),
                 "scheduler": sched.state_dict(), "scaler": scaler.state_dict(), "history": history,
-                "best": best, "version": __version__}})
+                "best": best, "version": __version__,
+                **({"aux": stage.aux.state_dict()} if stage.aux is not None else {})}})
         return path
 
     def validate() -> None:

@@ -77,7 +77,8 @@ class PairDataset(Dataset):
     """A mix of sources with weights; the draw of item `i` is fixed by (seed, i), so DDP ranks (which ask for
     disjoint indices) never share a pair and a resumed run continues with the pairs it would have drawn."""
 
-    def __init__(self, sources: list[tuple[Source, float]], cfg: PairConfig, length: int, seed: int = 0):
+    def __init__(self, sources: list[tuple[Source, float]], cfg: PairConfig, length: int, seed: int = 0,
+                 keep_day: bool = False):
         if not sources:
             raise ValueError("PairDataset: no training source given")
         weights = np.array([w for _, w in sources], dtype=np.float64)
@@ -86,6 +87,7 @@ class PairDataset(Dataset):
         self.sources = [s for s, _ in sources]
         self.p = weights / weights.sum()
         self.cfg, self.length, self.seed = cfg, length, seed
+        self.keep_day = keep_day  # also return the crops before darkening (the distillation teacher's input)
 
     def __len__(self) -> int:
         return self.length
@@ -102,6 +104,7 @@ class PairDataset(Dataset):
             raise RuntimeError(f"PairDataset: 20 draws in a row gave no usable pair (last source "
                                f"{self.sources[src].name!r}); check its boxes")
         template, search, gt, pad = cropped
+        day_crops = (template, search)
         night = not pair.daylight
         if pair.daylight and rng.random() < self.cfg.dark_prob:
             template, search = night_look([template, search], rng, self.cfg.darken)
@@ -109,6 +112,10 @@ class PairDataset(Dataset):
         if rng.random() < self.cfg.gray_prob:
             template, search = (np.repeat(c.mean(axis=2, keepdims=True), 3, axis=2).astype(np.uint8)
                                 for c in (template, search))
-        return {"template": to_tensor(template), "search": to_tensor(search),
+        item = {"template": to_tensor(template), "search": to_tensor(search),
                 "box": torch.from_numpy(gt.astype(np.float32)), "prompt": pair.prompt, "source": src, "night": night,
                 "brightness": crop_brightness(search, pad)}
+        if self.keep_day:
+            item.update(template_day=torch.from_numpy(np.ascontiguousarray(day_crops[0])),
+                        search_day=torch.from_numpy(np.ascontiguousarray(day_crops[1])), has_day=pair.daylight)
+        return item

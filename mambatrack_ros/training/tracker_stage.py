@@ -12,6 +12,7 @@ from torch import nn
 from mambatrack_ros.model.losses import generate_heatmap, tracking_loss
 from mambatrack_ros.model.mambatrack import MambaTrack
 from mambatrack_ros.tracking.tracker import TrackerConfig
+from mambatrack_ros.training.distill import FeatureDistillation
 
 
 def xywh_to_cxcywh(box: torch.Tensor) -> torch.Tensor:
@@ -29,9 +30,13 @@ class TrackerObjective(nn.Module):
     """Batch -> (loss, stats). Prompts are encoded inside forward, so DDP sees the language branch's use."""
 
     def __init__(self, model: MambaTrack, enhance_prob: float = 0.0,
-                 enhance_threshold: float = TrackerConfig().enhance_threshold):
+                 enhance_threshold: float = TrackerConfig().enhance_threshold,
+                 distill: FeatureDistillation | None = None, distill_weight: float = 1.0):
         super().__init__()
         self.model, self.enhance_prob, self.enhance_threshold = model, enhance_prob, enhance_threshold
+        self.distill, self.distill_weight = distill, distill_weight
+        if distill is not None:
+            distill.attach(model.backbone.layers)
 
     def text_features(self, prompts: list[str], device: torch.device) -> torch.Tensor:
         """One batched encoding of the distinct prompts, gathered back to batch order."""
@@ -60,4 +65,9 @@ class TrackerObjective(nn.Module):
         cfg = self.model.config
         heatmap = generate_heatmap(box, cfg.search_size, cfg.stride)
         loss, stats = tracking_loss(out, xywh_to_cxcywh(box), heatmap)
-        return loss, {k: float(v) for k, v in stats.items()}
+        stats = {k: float(v) for k, v in stats.items()}
+        if self.distill is not None:
+            distill = self.distill.loss(batch["template_day"], batch["search_day"], batch["has_day"])
+            loss = loss + self.distill_weight * distill
+            stats["Loss/distill"] = float(distill.detach())
+        return loss, stats
