@@ -13,6 +13,7 @@ mambatrack:
     # Lost target: `lost_frames` consecutive frames under `score_threshold`
     score_threshold: 0.3
     lost_frames: 5
+    size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
     # Inputs
     image_reliability: best_effort   # best_effort (matches any camera) | reliable (lossless bag playback)
     subscribe_compressed: false      # also subscribe to image/compressed

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from mambatrack_ros.tracking.crops import box_to_crop, clip_box, crop_side, map_box_back, sample_target
+from mambatrack_ros.tracking.crops import box_to_crop, clip_box, crop_side, damp_size, map_box_back, sample_target
 
 
 def _frame_with_square(h: int, w: int, box: tuple[int, int, int, int]) -> np.ndarray:
@@ -86,6 +86,16 @@ def test_clip_box_keeps_a_usable_box_inside_the_frame():
     assert clip_box((500.0, 500.0, 30.0, 30.0), 100, 200) == (190.0, 90.0, 10.0, 10.0)
     assert clip_box((50.0, 50.0, 2.0, 1.0), 100, 200, min_size=10.0) == (50.0, 50.0, 10.0, 10.0)
     assert clip_box((0.0, 0.0, 50.0, 50.0), 6, 8, min_size=10.0) == (0.0, 0.0, 8.0, 6.0)
+
+
+def test_damp_size_keeps_the_centre_and_applies_a_share_of_the_scale_change():
+    previous, predicted = (100.0, 100.0, 20.0, 40.0), (90.0, 60.0, 80.0, 160.0)  # 4x larger, centre (130, 140)
+    assert damp_size(predicted, previous, 1.0) == predicted
+    x, y, w, h = damp_size(predicted, previous, 0.5)
+    assert (w, h) == pytest.approx((40.0, 80.0))  # sqrt(4) = 2x: half the change in log scale
+    assert (x + w / 2, y + h / 2) == pytest.approx((130.0, 140.0))
+    shrunk = damp_size((100.0, 100.0, 5.0, 10.0), previous, 0.5)
+    assert shrunk[2:] == pytest.approx((10.0, 20.0)), "a shrink is damped the same way as a growth"
 
 
 @pytest.mark.parametrize("box", [(0, 0, 0, 10), (0, 0, 10, -1), (0, 0, float("nan"), 5), (1, 2, 3)])

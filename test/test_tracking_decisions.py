@@ -95,7 +95,7 @@ def test_config_from_dict_names_unknown_fields_and_round_trips():
 @pytest.mark.parametrize("field, value", [
     ("enhance_mode", "sometimes"), ("lost_frames", 0), ("lost_frames", 2.5), ("score_threshold", -0.1),
     ("enhance_threshold", 1.5), ("device", "gpu"), ("search_factor", 0.0), ("lost_search_factor", 2.0),
-    ("min_box_size", float("inf")), ("checkpoint", ""), ("preset", None),
+    ("min_box_size", float("inf")), ("checkpoint", ""), ("preset", None), ("size_rate", 0.0), ("size_rate", 1.5),
 ])
 def test_config_rejects_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):

@@ -25,6 +25,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "enhance_threshold": (_TRACKER.enhance_threshold, "Crop brightness in [0, 1] below which enhance_mode auto runs the enhancer."),
     "score_threshold": (_TRACKER.score_threshold, "Tracker confidence in [0, 1] below which a frame counts as a miss."),
     "lost_frames": (_TRACKER.lost_frames, "Consecutive misses after which the target is reported lost (>= 1)."),
+    "size_rate": (_TRACKER.size_rate, "Share of the predicted box-size change applied per frame, in (0, 1]; 1 = none damped."),
     "image_reliability": ("best_effort", "QoS reliability of image subscriptions: best_effort or reliable."),
     "subscribe_compressed": (False, "Also subscribe to image/compressed (sensor_msgs/CompressedImage)."),
     "initial_roi": ([0.0, 0.0, 0.0, 0.0], "x, y, w, h in pixels to start on the first frame; all zero = none."),
@@ -36,7 +37,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "diagnostics_period": (1.0, "Seconds between /diagnostics messages (> 0)."),
 }
 TRACKER_FIELDS = ("checkpoint", "preset", "device", "enhance_mode", "enhance_threshold", "score_threshold",
-                  "lost_frames")
+                  "lost_frames", "size_rate")
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,7 @@ def settings_from_values(values: dict[str, Any]) -> NodeSettings:
             checkpoint=_string(values, "checkpoint"), preset=_string(values, "preset"),
             device=_string(values, "device"), enhance_mode=_string(values, "enhance_mode"),
             enhance_threshold=_number(values, "enhance_threshold"), score_threshold=_number(values, "score_threshold"),
-            lost_frames=_integer(values, "lost_frames", 1))
+            lost_frames=_integer(values, "lost_frames", 1), size_rate=_number(values, "size_rate"))
     except ValueError as err:
         raise ValueError(str(err).replace("TrackerConfig.", "parameter ")) from None
     max_prompt = _integer(values, "max_prompt_length", 1)

@@ -108,6 +108,20 @@ def map_box_back(crop_box: Box, source_box: Box, resize_factor: float, output_si
     )
 
 
+def damp_size(box: Box, previous: Box, rate: float) -> Box:
+    """Keep ``box``'s centre but apply only ``rate`` of its size change, geometrically (SiamRPN's size ``lr``).
+
+    A scale prior for a weak size head: a one-frame overestimate widens the next search crop, which
+    invites a larger estimate still; damping breaks that loop. ``rate=1`` returns ``box`` unchanged.
+    """
+    if rate >= 1.0:
+        return box
+    cx, cy = box[0] + box[2] / 2, box[1] + box[3] / 2
+    w = previous[2] * (box[2] / previous[2]) ** rate
+    h = previous[3] * (box[3] / previous[3]) ** rate
+    return (cx - w / 2, cy - h / 2, w, h)
+
+
 def clip_box(box: Box, height: int, width: int, min_size: float = 10.0) -> Box:
     """Clip ``box`` to a ``height`` x ``width`` frame, keeping at least ``min_size`` pixels per side.
 

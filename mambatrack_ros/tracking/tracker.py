@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from mambatrack_ros.tracking.crops import Box, clip_box, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.crops import Box, clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
@@ -56,6 +56,8 @@ class TrackerConfig:
     """Search factor while lost, around the last confident box, with no cosine window."""
     min_box_size: float = 10.0
     """Smallest box side in pixels after clipping (OSTrack's clip margin)."""
+    size_rate: float = 1.0
+    """Share of the predicted size change applied per frame, in (0, 1]; 1 = OSTrack (no damping)."""
 
     def __post_init__(self) -> None:
         for name in ("checkpoint", "preset", "device", "enhance_mode"):
@@ -71,6 +73,7 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.enhance_mode must be one of {choices}, got {self.enhance_mode!r}")
         _check_number(self, "enhance_threshold", 0.0, 1.0)
         _check_number(self, "score_threshold", 0.0, 1.0)
+        _check_number(self, "size_rate", 0.0, 1.0, low_inclusive=False)
         if isinstance(self.lost_frames, bool) or not isinstance(self.lost_frames, int) or self.lost_frames < 1:
             raise ValueError(f"TrackerConfig.lost_frames must be an integer >= 1, got {self.lost_frames!r}")
         for name in ("template_factor", "search_factor", "lost_search_factor", "min_box_size"):
@@ -269,7 +272,7 @@ class Tracker:
             (cx, cy, w, h), score = decode_response(score_map, out["size_map"], out["offset_map"], window)
             crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
             if all(math.isfinite(v) for v in (score, *crop_box)):
-                predicted = map_box_back(crop_box, source, resize_factor, size)
+                predicted = damp_size(map_box_back(crop_box, source, resize_factor, size), source, cfg.size_rate)
             else:
                 self._warn_non_finite(score, crop_box)
                 score, predicted = 0.0, source
