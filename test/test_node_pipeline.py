@@ -42,8 +42,11 @@ def test_mailbox_newest_frame_wins_and_reset_cancels_older_roi():
     box.post_roi((0, 0, 1, 1))
     box.post_reset()
     box.post_prompt("car")
+    assert box.post_frame(3) is False, "after the reset the ROI's start frame is an ordinary frame"
+    assert box.post_frame(4) is True
     work = box.take(timeout=0.1)
-    assert (work.frame, work.reset, work.roi, work.prompt) == (2, True, None, "car")
+    assert (work.frame, work.reset, work.roi, work.prompt) == (4, True, None, "car")
+    assert box.dropped == 3  # 1 by 2, 2 by the ROI (it predates it), 3 by 4
     box.post_reset()
     box.post_roi((1, 1, 2, 2))
     work = box.take(timeout=0.1)
@@ -51,6 +54,26 @@ def test_mailbox_newest_frame_wins_and_reset_cancels_older_roi():
     assert box.take(timeout=0.05) is None  # nothing pending: waits, then gives up
     box.close()
     assert box.take() is None
+
+
+def test_mailbox_keeps_the_first_frame_after_a_roi_for_the_start():
+    box = Mailbox()
+    box.post_frame("before")
+    box.post_roi((5, 5, 10, 10))
+    for frame in ("start", "later", "newest"):
+        box.post_frame(frame)
+    first = box.take(timeout=0.1)
+    assert (first.roi, first.frame) == ((5, 5, 10, 10), "start"), "the ROI must start on the frame after it"
+    second = box.take(timeout=0.1)
+    assert (second.roi, second.frame) == (None, "newest")
+    assert box.dropped == 2  # "before" (predates the ROI) and "later" (newest wins behind the start frame)
+
+    box.post_roi((1, 1, 4, 4))  # the worker takes the ROI before its frame arrives
+    assert box.take(timeout=0.1).frame is None
+    box.post_frame("start2")
+    box.post_frame("after2")
+    assert box.take(timeout=0.1).frame == "start2"
+    assert box.take(timeout=0.1).frame == "after2"
 
 
 def test_pipeline_copies_headers_and_restarts_with_new_track_ids(checkpoint):

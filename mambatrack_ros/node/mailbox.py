@@ -3,6 +3,11 @@
 A frame that is overwritten before the worker takes it is counted as dropped, so latency never grows
 with load and memory stays at one frame. Commands get one slot each as well; a reset cancels a ROI that
 was posted before it, so the worker sees the same order the node received.
+
+The one exception to newest-wins: the first frame after a ROI is the frame the ROI was drawn for
+("start on the next frame"), so it is kept until the worker takes it, and newer frames queue behind it in
+the ordinary slot. Without that, a busy worker would start the track on a later frame with the old box.
+A frame still waiting when a ROI arrives predates it and is dropped.
 """
 from __future__ import annotations
 
@@ -28,6 +33,8 @@ class Mailbox:
         self._frame: Any | None = None
         self._prompt: str | None = None
         self._roi: Box | None = None
+        self._start_frame: Any | None = None
+        self._start_pending = False  # a ROI arrived and its start frame has not yet
         self._reset = False
         self._closed = False
         self.dropped = 0
@@ -35,6 +42,10 @@ class Mailbox:
     def post_frame(self, frame: Any) -> bool:
         """Put the newest frame in the slot; True when it replaced one the worker never saw."""
         with self._cond:
+            if self._start_pending:
+                self._start_frame, self._start_pending = frame, False
+                self._cond.notify()
+                return False
             replaced = self._frame is not None
             if replaced:
                 self.dropped += 1
@@ -49,12 +60,19 @@ class Mailbox:
 
     def post_roi(self, roi: Box) -> None:
         with self._cond:
-            self._roi = roi
+            for waiting in (self._frame, self._start_frame):
+                self.dropped += waiting is not None
+            self._roi, self._frame, self._start_frame, self._start_pending = roi, None, None, True
             self._cond.notify()
 
     def post_reset(self) -> None:
         with self._cond:
-            self._reset, self._roi = True, None
+            if self._start_frame is not None:  # its ROI is cancelled: an ordinary frame again, newest wins
+                if self._frame is None:
+                    self._frame = self._start_frame
+                else:
+                    self.dropped += 1
+            self._reset, self._roi, self._start_frame, self._start_pending = True, None, None, False
             self._cond.notify()
 
     def take(self, timeout: float | None = None) -> Work | None:
@@ -62,8 +80,12 @@ class Mailbox:
         with self._cond:
             if not self._cond.wait_for(self._pending, timeout) or self._closed:
                 return None
-            work = Work(self._reset, self._prompt, self._roi, self._frame)
-            self._reset, self._prompt, self._roi, self._frame = False, None, None, None
+            if self._start_frame is not None:  # the ROI's start frame first; a newer frame waits for the next take
+                frame, self._start_frame = self._start_frame, None
+            else:
+                frame, self._frame = self._frame, None
+            work = Work(self._reset, self._prompt, self._roi, frame)
+            self._reset, self._prompt, self._roi = False, None, None
             return work
 
     def close(self) -> None:
@@ -72,5 +94,5 @@ class Mailbox:
             self._cond.notify_all()
 
     def _pending(self) -> bool:
-        return self._closed or self._reset or self._frame is not None or self._prompt is not None \
-            or self._roi is not None
+        return self._closed or self._reset or self._frame is not None or self._start_frame is not None \
+            or self._prompt is not None or self._roi is not None

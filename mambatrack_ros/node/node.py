@@ -91,8 +91,10 @@ class MambaTrackNode(Node):
         self._last_state = TrackState.IDLE
         self._last_score: float | None = None
         self._last_enhanced = False
-        self._pipeline = TrackingPipeline(self._settings.tracker, self._settings.initial_roi,
-                                          self._settings.initial_prompt, self._settings.max_prompt_length)
+        self._pipeline = TrackingPipeline(self._settings.tracker, None, self._settings.initial_prompt,
+                                          self._settings.max_prompt_length)
+        if self._settings.initial_roi is not None:  # through the mailbox, so it starts on the first frame received
+            self._mailbox.post_roi(self._settings.initial_roi)
 
         self._detections_pub = self.create_publisher(Detection2DArray, "detections", DETECTIONS_QOS)
         self._enhanced_pub = self.create_publisher(Image, "enhanced_image", IMAGE_OUT_QOS)
