@@ -11,7 +11,7 @@ from mambatrack_ros.training.runtime import Dist, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.sources import ClipSource
 from mambatrack_ros.training.tracker_stage import TrackerObjective
-from test_training import moving_box_clip, small_model
+from test_training import moving_box_clip, optimise, small_model
 
 
 @pytest.fixture(scope="module")
@@ -45,14 +45,7 @@ def test_distillation_loss_falls_and_only_day_pairs_count(teacher):
     distill = FeatureDistillation(teacher, model.config.embed_dim, layer=0)
     objective = TrackerObjective(model, distill=distill)
     batch = torch.utils.data.default_collate([day_pairs()[i] for i in range(4)])
-    opt = torch.optim.AdamW(objective.parameters(), lr=3e-3)
-    losses = []
-    for _ in range(8):
-        loss, stats = objective(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(stats["Loss/distill"])
+    losses = optimise(objective, batch, steps=8, lr=3e-3, stat="Loss/distill")
     assert losses[-1] < losses[0] - 0.05, f"distillation loss did not fall: {losses}"
 
     batch["has_day"] = torch.zeros(4, dtype=torch.bool)

@@ -83,18 +83,22 @@ def test_search_jitter_follows_ostrack_ranges():
     assert np.abs(shift).max() <= 1.5 * np.sqrt(boxes[:, 2] * boxes[:, 3]).max()
 
 
-def test_a_few_steps_lower_the_loss():
-    model = small_model()
-    objective = TrackerObjective(model)
-    batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
-    losses = []
-    for _ in range(6):
-        loss, _ = objective(batch)
+def optimise(objective: torch.nn.Module, batch: dict, steps: int, lr: float, stat: str = "") -> list[float]:
+    """Adam steps on one batch; the loss (or the stat named ``stat``) after each forward."""
+    opt = torch.optim.AdamW([p for p in objective.parameters() if p.requires_grad], lr=lr)
+    values = []
+    for _ in range(steps):
+        loss, stats = objective(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(loss.item())
+        values.append(stats[stat] if stat else loss.item())
+    return values
+
+
+def test_a_few_steps_lower_the_loss():
+    batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
+    losses = optimise(TrackerObjective(small_model()), batch, steps=6, lr=2e-3)
     assert losses[-1] < 0.8 * losses[0], f"loss did not go down: {losses}"
 
 

@@ -17,6 +17,7 @@ from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjecti
     enhance_uint8, held_out_pairs, image_scores
 from mambatrack_ros.training.image_metrics import gamma_correct, psnr, ssim
 from mambatrack_ros.training.sources import GENERIC_PROMPT, PatchSource, pick_prompt
+from test_training import optimise
 
 
 def _img(path: Path, value: int = 120, size: tuple[int, int] = (64, 48)) -> Path:
@@ -138,15 +139,9 @@ def test_enhancer_steps_lower_l1_and_scores_compare_to_gamma(tmp_path):
     data = EnhancerData(day, [])
     ds = EnhancerPairs(data, size=32, seed=0)
     batch = torch.utils.data.default_collate([ds[i] for i in range(4)])
-    objective = EnhancerObjective(model)
-    opt = torch.optim.Adam(model.mlle.parameters(), lr=2e-3)
-    losses = []
-    for _ in range(5):
-        loss, _ = objective(batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
+    model.requires_grad_(False)
+    model.mlle.requires_grad_(True)
+    losses = optimise(EnhancerObjective(model), batch, steps=5, lr=2e-3)
     assert losses[-1] < losses[0], losses
     scores = image_scores(held_out_pairs(data, 2, size=32), lambda ims: enhance_uint8(model, ims, "cpu"))
     assert {"psnr_enhancer", "psnr_gamma", "psnr_input", "ssim_enhancer"} <= scores.keys()
