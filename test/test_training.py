@@ -142,6 +142,20 @@ def test_resume_continues_at_the_same_step_with_the_same_optimiser(tmp_path):
         torch.testing.assert_close(v, resumed["model"][k], msg=f"{k} differs after resume")
 
 
+def test_resume_with_another_length_moves_a_learning_rate_drop_still_ahead(tmp_path):
+    def cfg(steps: int, drop_at: float) -> TrainConfig:
+        return TrainConfig(out=str(tmp_path / "run"), steps=steps, lr_drop_at=drop_at, lr=1e-3, batch_size=2,
+                           log_every=1, ckpt_every_s=1e9, threads=1)
+
+    first = run(cfg(2, 2.5), tracker_stage())  # drop planned at step 5, not reached
+    longer = read_checkpoint(run(cfg(6, 0.6), tracker_stage(), resume=str(first)))["training"]
+    assert longer["step"] == 6 and longer["scheduler"]["step_size"] == 4
+    sched = longer["scheduler"]
+    assert sched["_last_lr"] == pytest.approx([0.1 * lr for lr in sched["base_lrs"]]), "no drop at step 4"
+    with pytest.raises(ValueError, match="cannot move the learning-rate drop from step 4 to 5 at step 6"):
+        run(cfg(10, 0.5), tracker_stage(), resume=str(tmp_path / "run" / "last.pt"))
+
+
 def test_a_checkpoint_of_another_preset_or_stage_is_refused(tmp_path):
     last = run(_cfg(tmp_path, 1), tracker_stage())
     with pytest.raises(CheckpointError, match=r"preset 'tiny', expected 'paper'"):

@@ -114,6 +114,21 @@ def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.
     return torch.optim.lr_scheduler.StepLR(opt, step_size=drop, gamma=cfg.lr_drop_factor)
 
 
+def retime_schedule(sched: torch.optim.lr_scheduler.StepLR, cfg: TrainConfig, step: int) -> None:
+    """A resumed run may be given another ``--steps`` (to fit the time left): the drop moves with it.
+
+    Only a drop still ahead can move; one already taken stays taken.
+    """
+    drop = max(1, int(round(cfg.steps * cfg.lr_drop_at)))
+    if drop == sched.step_size:
+        return
+    if step >= min(drop, sched.step_size):
+        raise ValueError(f"cannot move the learning-rate drop from step {sched.step_size} to {drop} at step "
+                         f"{step}: one of them has passed; resume with the original --steps / --lr-drop-at")
+    log.info("run length changed: learning-rate drop moved from step %d to %d", sched.step_size, drop)
+    sched.step_size = drop
+
+
 class StepSampler(Sampler[int]):
     """Pair indices for steps `start..steps` of this rank: step s, rank r, slot j -> (s * world + r) * n + j.
 
@@ -202,6 +217,7 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     if state:
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        retime_schedule(sched, cfg, state["step"])
         scaler.load_state_dict(state["scaler"])
         step, history, best = state["step"], state["history"], state.get("best", -math.inf)
         if stage.aux is not None and "aux" in state:
