@@ -53,12 +53,15 @@ def test_worker_exception_is_reported_and_the_node_keeps_serving(tmp_path, capfd
             client.wait_for_subscribers(roi)
             roi.publish(box_to_roi((60.0, 100.0, 40.0, 40.0)))
             deadline = time.monotonic() + 90
-            while True:  # the ROI may reach the worker one frame after the first image
+            out = None
+            while out is None or not out.detections:  # the ROI may reach the worker one frame after the first image
+                assert time.monotonic() < deadline, "no detections with a box after the ROI"
                 stamp = time.time_ns()
                 camera.publish(rgb_to_image(moving_square(1), make_header(stamp, "camera")))
-                out = detections.wait_for(lambda m: stamp_ns(m.header) == stamp, 60, what="detections")
-                if out.detections or time.monotonic() > deadline:
-                    break
+                try:
+                    out = detections.wait_for(lambda m: stamp_ns(m.header) == stamp, 5, what="detections")
+                except AssertionError:  # a frame waiting when the ROI arrives is dropped: send the next one
+                    out = None
             assert len(out.detections) == 1
     finally:
         node.close()
