@@ -3,11 +3,14 @@ the recorder command records what the player publishes."""
 import threading
 
 import numpy as np
+import pytest
 from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagReader
+from mambatrack_ros.bag.play import BagPlayer
 from mambatrack_ros.bag.record import BagRecorder
 from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from msg_adapters import frame_of, stamp_ns
@@ -57,6 +60,26 @@ def test_player_drives_the_node_and_recorder_captures_detections(tmp_path):
     assert got and {stamp_ns(d.header) for d in got} <= set(stamps)
     first = detections_to_tracks(got[0])
     assert first and first[0].box == ROI, "the ROI started the track (on the first frame the node took)"
+
+
+@pytest.mark.parametrize("lead_s", [0.0, 0.4])
+def test_player_sends_the_roi_a_lead_ahead_of_the_first_image(tmp_path, lead_s):
+    """A ROI recorded with the first frame goes out lead_s before it: a new reader may get it late.
+    /clock holds meanwhile: it never goes back."""
+    _bag(tmp_path / "in", frames=3)
+    sent: list[tuple[str, int, int]] = []
+    with RosClient("bag_lead_test") as client, BagReader(tmp_path / "in") as reader:
+        clock = client.collect(Clock, "/clock")
+        player = BagPlayer(client.node, reader, topics=[T.ROI, T.IMAGE], clock_hz=100.0, lead_s=lead_s)
+        wait_until(lambda: client.node.count_subscribers("/clock") > 0, 15, what="the /clock subscriber")
+        player.play(lambda msg, wall_ns: sent.append((msg.topic, wall_ns, msg.stamp_ns)))
+        clock.wait_for(lambda m: stamp_ns(m.clock) == sent[-1][2], 15, what="the clock at the last frame")
+        ticks = [stamp_ns(m.clock) for m in clock.messages]
+    assert [topic for topic, _, _ in sent] == [T.ROI, T.IMAGE, T.IMAGE, T.IMAGE]
+    assert len(ticks) > 10 and all(np.diff(ticks) >= 0), "the clock must not go back"
+    gaps = np.diff([wall for _, wall, _ in sent]) / 1e9
+    assert lead_s <= gaps[0] < lead_s + 0.1, gaps
+    assert np.allclose(gaps[1:], 0.1, atol=0.05), "the frames keep their rate after the lead"
 
 
 def test_record_command_records_the_player(tmp_path):

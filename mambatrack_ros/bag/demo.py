@@ -133,7 +133,8 @@ def run_live(bag: Path, out_bag: Path, rate: float, node: NodeChild, ready_timeo
     try:
         recorder = BagRecorder(ros_node, out_bag, [T.DETECTIONS, T.ENHANCED, T.PROMPT, T.ROI, T.GROUNDTRUTH],
                                on_message=on_message)
-        player = BagPlayer(ros_node, reader, rate=rate, topics=[T.PROMPT, T.ROI, T.IMAGE, T.GROUNDTRUTH])
+        player = BagPlayer(ros_node, reader, rate=rate, topics=[T.PROMPT, T.ROI, T.IMAGE, T.GROUNDTRUTH],
+                           lead_s=1.0)
         print("waiting for the node (loading torch and the weights) ...", flush=True)
         node.wait_ready(ready_timeout)
         missing = player.wait_for_subscribers(ready_timeout, [T.IMAGE, T.PROMPT, T.ROI])

@@ -55,13 +55,20 @@ class BagPlayer:
 
     ``remap`` renames topics (bag name -> graph name). ``on_publish(message, wall_ns)`` is called right
     after each publish, e.g. to measure end-to-end latency against the node's outputs.
+
+    ``lead_s``: wall seconds added between a prompt / ROI that precedes the first image and that image. A
+    freshly matched reliable reader can get its first sample a few hundred ms late; a ROI that lands after
+    the first frames starts the track on a later frame with the first frame's box.
     """
 
     def __init__(self, node: Node, reader: BagReader, *, rate: float = 1.0, topics: Sequence[str] | None = None,
                  remap: dict[str, str] | None = None, clock: bool = True, clock_hz: float = 40.0,
-                 best_effort_images: bool = False) -> None:
+                 best_effort_images: bool = False, lead_s: float = 0.0) -> None:
         if not rate > 0:
             raise ValueError(f"rate={rate!r}: must be > 0")
+        if not lead_s >= 0:
+            raise ValueError(f"lead_s={lead_s!r}: must be >= 0")
+        self.lead_s = float(lead_s)
         if clock and not clock_hz > 0:
             raise ValueError(f"clock_hz={clock_hz!r}: must be > 0")
         self.node, self.reader, self.rate = node, reader, float(rate)
@@ -105,19 +112,29 @@ class BagPlayer:
         stats = PlayStats(published={t: 0 for t in self.topics})
         wall0 = bag0 = None
         last_clock = 0.0
+        images, commands_before, first_image = set(self.image_topics), False, True
+        msg_ns = 0  # stamp of the last message published
         for msg in self.reader.messages(self.topics):
             if wall0 is None:
                 wall0, bag0 = time.monotonic(), msg.stamp_ns
+            if msg.topic in images:
+                if first_image and commands_before:
+                    wall0 += self.lead_s
+                first_image = False
+            elif self.reader.topics[msg.topic] in LATCHED_TYPES:
+                commands_before = True
             due = wall0 + (msg.stamp_ns - bag0) / 1e9 / self.rate
             while (now := time.monotonic()) < due and not self._stop.is_set():
                 if self._clock_period is not None and now - last_clock >= self._clock_period:
-                    self._publish_clock(bag0 + int((now - wall0) * self.rate * 1e9))
+                    # max: during a lead the clock holds at the last message instead of going back
+                    self._publish_clock(max(msg_ns, bag0 + int((now - wall0) * self.rate * 1e9)))
                     last_clock = now
                 time.sleep(min(due - now, self._clock_period or 0.05))
             if self._stop.is_set():
                 break
             stats.max_lag_ms = max(stats.max_lag_ms, (time.monotonic() - due) * 1e3)
-            self._publish_clock(msg.stamp_ns)
+            msg_ns = msg.stamp_ns
+            self._publish_clock(msg_ns)
             self._pubs[msg.topic].publish(msg.raw)
             stats.published[msg.topic] += 1
             if on_publish is not None:
@@ -148,6 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="SECONDS",
                    help="first wait up to this long until the --wait-topics have a subscriber")
     p.add_argument("--wait-topics", nargs="+", help="topics --wait-subscribers waits for (default: the image topics)")
+    p.add_argument("--lead", type=float, default=0.5, metavar="SECONDS",
+                   help="wait this long between a prompt / ROI that precedes the first image and that image "
+                        "(default 0.5: the node must have the ROI before its frame)")
     p.add_argument("--linger", type=float, default=0.5, metavar="SECONDS",
                    help="keep the publishers up this long after the last message (reliable delivery)")
     return p
@@ -167,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     node = Node("mambatrack_play")
     try:
         player = BagPlayer(node, reader, rate=args.rate, topics=args.topics, remap=remap,
-                           clock=not args.no_clock, clock_hz=args.clock_hz, best_effort_images=args.best_effort)
+                           clock=not args.no_clock, clock_hz=args.clock_hz, best_effort_images=args.best_effort,
+                           lead_s=args.lead)
         if args.wait_subscribers > 0:
             missing = player.wait_for_subscribers(args.wait_subscribers, args.wait_topics)
             if missing:
