@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from mambatrack_ros.evaluation.metrics import aggregate, ope_scores
+from mambatrack_ros.model.checkpoint import load_checkpoint
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
-from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig
+from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training.sources import Clip
-from mambatrack_ros.training.validation import track_clip
+from mambatrack_ros.training.validation import validate_tracker
 
 SEEDS = (7, 900100, 900101)  # the demo flight and two test flights of the model card
 MARGIN = 0.25  # AUC above standing still: v2 is about 0.5 above, v1 was about 0.13 above
@@ -27,7 +28,6 @@ def flights() -> list[Clip]:
 
 
 def test_shipped_tiny_follows_the_target_on_night_flights(flights):
-    tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))
-    tracked = aggregate([ope_scores(*track_clip(tracker, clip)) for clip in flights])
-    still = aggregate([ope_scores(np.repeat(c.boxes[:1], len(c.boxes), axis=0), c.boxes) for c in flights])
-    assert tracked.auc > still.auc + MARGIN, (tracked.auc, still.auc)
+    tracked = validate_tracker(load_checkpoint("tiny"), flights, config=TrackerConfig(device="cpu"))["auc"]
+    still = aggregate([ope_scores(np.repeat(c.boxes[:1], len(c.boxes), axis=0), c.boxes) for c in flights]).auc
+    assert tracked > still + MARGIN, (tracked, still)
