@@ -112,17 +112,15 @@ class BagPlayer:
         stats = PlayStats(published={t: 0 for t in self.topics})
         wall0 = bag0 = None
         last_clock = 0.0
-        images, commands_before, first_image = set(self.image_topics), False, True
+        images = self.image_topics
+        commands = [t for t in self.topics if self.reader.topics[t] in LATCHED_TYPES]
         msg_ns = 0  # stamp of the last message published
         for msg in self.reader.messages(self.topics):
             if wall0 is None:
                 wall0, bag0 = time.monotonic(), msg.stamp_ns
-            if msg.topic in images:
-                if first_image and commands_before:
-                    wall0 += self.lead_s
-                first_image = False
-            elif self.reader.topics[msg.topic] in LATCHED_TYPES:
-                commands_before = True
+            if msg.topic in images and not any(stats.published[t] for t in images) \
+                    and any(stats.published[t] for t in commands):
+                wall0 += self.lead_s  # the first image, after a prompt / ROI
             due = wall0 + (msg.stamp_ns - bag0) / 1e9 / self.rate
             while (now := time.monotonic()) < due and not self._stop.is_set():
                 if self._clock_period is not None and now - last_clock >= self._clock_period:
