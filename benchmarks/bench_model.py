@@ -57,8 +57,7 @@ def bench(preset: str, iters: int, threads: int) -> None:
     n_z = cfg.num_template_tokens
     with torch.inference_mode():
         text = model.encode_prompt("a white car driving on the road at night")
-        norm = lambda x: (x - model.pixel_mean) / model.pixel_std  # noqa: E731
-        tokens = model.backbone(norm(template), norm(search))
+        tokens = model.backbone(template, search)
         fused = model.cmm(tokens[:, n_z:], tokens[:, :n_z], text)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(1, -1, s, s).contiguous()

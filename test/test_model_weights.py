@@ -6,7 +6,7 @@ import torch
 
 from mambatrack_ros.model import CheckpointError, build_model, get_preset, load_checkpoint, save_checkpoint
 from mambatrack_ros.model.language import LanguageEncoder, load_mamba_lm_weights
-from mambatrack_ros.model.vim import VisionMambaEncoder, load_vim_weights
+from mambatrack_ros.model.vim import build_encoder, load_vim_weights
 
 
 def _mamba_layer(prefix: str, d_model: int, d_state: int = 16) -> dict:
@@ -91,10 +91,10 @@ def test_vim_s_loads_middle_cls_layout_and_interpolates_pos_embed(tmp_path):
     state = _vim_s_state(2, cls_value=1000.0)
     path = tmp_path / "vim_s_midclstok.pth"
     torch.save({"model": state}, path)
-    encoder = VisionMambaEncoder(get_preset("paper").replace(depth=2))
+    encoder = build_encoder(get_preset("paper").replace(depth=2))
     load_vim_weights(encoder, path)
     assert torch.equal(encoder.layers[1].mixer.x_proj_b.weight, state["layers.1.mixer.x_proj_b.weight"])
-    assert torch.equal(encoder.patch_embed.proj.weight, state["patch_embed.proj.weight"])
+    assert torch.equal(encoder.stem.proj.weight, state["patch_embed.proj.weight"])
     for pos, side in ((encoder.pos_embed_z, 8), (encoder.pos_embed_x, 16)):
         assert pos.shape == (1, side * side, 384)
         grid = pos.detach().reshape(side, side, 384)
@@ -108,7 +108,7 @@ def test_vim_s_loads_middle_cls_layout_and_interpolates_pos_embed(tmp_path):
 def test_vim_wrong_width_lists_mismatched_keys(tmp_path):
     path = tmp_path / "vim.pth"
     torch.save({"model": _vim_s_state(1, 0.0)}, path)
-    encoder = VisionMambaEncoder(get_preset("tiny").replace(depth=1))
+    encoder = build_encoder(get_preset("tiny").replace(depth=1, stem="patch", match="none"))
     with pytest.raises(CheckpointError) as info:
         load_vim_weights(encoder, path)
     assert "shape mismatch" in str(info.value)

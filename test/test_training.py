@@ -25,7 +25,7 @@ from mambatrack_ros.training.sources import Clip, ClipSource
 from mambatrack_ros.training.tracker_stage import TrackerObjective
 
 REPO = Path(__file__).resolve().parents[1]
-SMALL = dict(embed_dim=32, depth=1, d_state=4, lm_d_model=32, lm_layers=1, lm_d_state=4, cmm_d_state=4,
+SMALL = dict(embed_dim=96, depth=1, d_state=4, lm_d_model=32, lm_layers=1, lm_d_state=4, cmm_d_state=4,
              head_channels=16, max_prompt_tokens=16)
 
 

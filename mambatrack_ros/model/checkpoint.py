@@ -20,7 +20,7 @@ from .presets import ModelConfig
 from .vim import load_vim_weights
 from .weights_io import CheckpointError, load_into, read_file
 
-__all__ = ["FORMAT", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
+__all__ = ["FORMAT", "CheckpointError", "save_checkpoint", "load_checkpoint", "load_matching", "resolve_checkpoint",
            "load_vim_weights", "load_mamba_lm_weights"]
 
 log = logging.getLogger(__name__)
@@ -91,6 +91,26 @@ def load_checkpoint(name_or_path: str | Path, device: str | torch.device = "cpu"
     model = model.to(device).eval()
     log.info("loaded %s checkpoint %s", config.preset, path)
     return model
+
+
+def load_matching(model: MambaTrack, name_or_path: str | Path) -> list[str]:
+    """Warm start: copy every tensor of the checkpoint whose name and shape match ``model``.
+
+    For a model whose preset changed (a new stem, a wider head): the parts that still fit are kept.
+    Returns the model's keys that were not filled (logged with the file's keys left unused).
+    """
+    path = resolve_checkpoint(name_or_path)
+    state = read_checkpoint(path)["model"]
+    own = model.state_dict()
+    fits = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    with torch.no_grad():
+        for key, value in fits.items():
+            own[key].copy_(value.to(own[key].dtype))
+    unfilled = sorted(set(own) - set(fits))
+    unused = sorted(set(state) - set(fits))
+    log.info("warm start from %s: %d tensors copied; %d of the model not in the file (e.g. %s); %d of the file "
+             "not used (e.g. %s)", path, len(fits), len(unfilled), unfilled[:3], len(unused), unused[:3])
+    return unfilled
 
 
 def count_parameters(module: nn.Module) -> tuple[int, int]:

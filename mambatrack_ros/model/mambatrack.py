@@ -17,27 +17,24 @@ from .language import LanguageEncoder
 from .mlle import MLLE
 from .presets import ModelConfig
 from .tokenizer import make_tokenizer
-from .vim import VisionMambaEncoder
+from .vim import VisionMambaEncoder, build_encoder
 
 log = logging.getLogger(__name__)
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
 class MambaTrack(nn.Module):
-    def __init__(self, config: ModelConfig) -> None:
+    """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in."""
+
+    def __init__(self, config: ModelConfig, mlle: MLLE, backbone: VisionMambaEncoder, language: LanguageEncoder,
+                 cmm: CrossModalMamba, head: CenterPredictor) -> None:
         super().__init__()
         self.config = config
         self.tokenizer = make_tokenizer(config.tokenizer, config.tokenizer_path, config.lm_vocab)
         self._truncated: set[str] = set()  # prompts already warned about: training re-tokenizes every batch
-        self.mlle = MLLE(config)
-        self.backbone = VisionMambaEncoder(config)
-        self.language = LanguageEncoder(config)
-        self.cmm = CrossModalMamba(config.embed_dim, config.cmm_d_state, config.cmm_expand, config.d_conv)
-        self.head = CenterPredictor(config.embed_dim, config.head_channels, config.feat_size)
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.mlle = mlle
+        self.backbone = backbone
+        self.language = language
+        self.cmm = cmm
+        self.head = head
 
     # language ------------------------------------------------------------------------------------------
     def tokenize(self, prompts: list[str], device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
@@ -78,7 +75,8 @@ class MambaTrack(nn.Module):
         return self.mlle(images).clamp(0.0, 1.0)
 
     def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
-        """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1]; text_feat (B, C) or None.
+        """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem normalises them);
+        text_feat (B, C) or None.
 
         Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
         pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
@@ -89,8 +87,7 @@ class MambaTrack(nn.Module):
             if img.dim() != 4 or img.shape[1] != 3 or tuple(img.shape[-2:]) != size:
                 raise ValueError(f"MambaTrack.forward: {name} has shape {tuple(img.shape)}, "
                                  f"expected (B, 3, {size[0]}, {size[1]})")
-        tokens = self.backbone((template - self.pixel_mean) / self.pixel_std,
-                               (search - self.pixel_mean) / self.pixel_std)
+        tokens = self.backbone(template, search)
         n_z = cfg.num_template_tokens
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
@@ -101,4 +98,8 @@ class MambaTrack(nn.Module):
 
 
 def build_model(config: ModelConfig) -> MambaTrack:
-    return MambaTrack(config)
+    """The parts ``config`` names, freshly initialised (pretrained weights are loaded afterwards)."""
+    return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config),
+                      language=LanguageEncoder(config),
+                      cmm=CrossModalMamba(config.embed_dim, config.cmm_d_state, config.cmm_expand, config.d_conv),
+                      head=CenterPredictor(config.embed_dim, config.head_channels, config.feat_size))

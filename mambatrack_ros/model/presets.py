@@ -9,6 +9,10 @@ from dataclasses import dataclass
 from typing import Any
 
 
+STEMS = ("patch", "nanotrack_v3")
+MATCHES = ("none", "pixelwise")
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size that shapes a parameter. Defaults are the paper's (Vim-S, mamba-130m, MLLE 40/[1,2,2])."""
@@ -18,6 +22,10 @@ class ModelConfig:
     template_size: int = 128
     search_size: int = 256
     stride: int = 16
+    # visual stem: "patch" (Vim-S's 16x16 patch embedding) or "nanotrack_v3" (pretrained MobileNetV3, 96 ch);
+    # match: "none" or "pixelwise" (template-search cosine similarity added to the search tokens)
+    stem: str = "patch"
+    match: str = "none"
     # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
     embed_dim: int = 384
     depth: int = 24
@@ -57,6 +65,13 @@ class ModelConfig:
         if self.mlle_n_feat % 4:
             raise ValueError(f"ModelConfig.mlle_n_feat={self.mlle_n_feat} must be a multiple of 4 "
                              "(the estimator's 5x5 conv has 4 groups)")
+        if self.stem not in STEMS:
+            raise ValueError(f"ModelConfig.stem={self.stem!r}: use one of {', '.join(STEMS)}")
+        if self.stem == "nanotrack_v3" and (self.stride, self.embed_dim) != (16, 96):
+            raise ValueError(f"ModelConfig: the nanotrack_v3 stem gives 96 channels at stride 16, got "
+                             f"embed_dim={self.embed_dim}, stride={self.stride}")
+        if self.match not in MATCHES:
+            raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
         if self.tokenizer not in ("gpt-neox-20b", "byte"):
             raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
 
@@ -96,14 +111,18 @@ class ModelConfig:
 
 PAPER = ModelConfig()
 
-# Same structure, sized for real time on 2 CPU cores with the compiled scan. The byte-level tokenizer keeps
-# the language embedding tiny (264 x 128); no pretrained language model exists at this size, so the
-# language encoder is trained. The enhancer keeps the estimator and the restorer U-Net, with 4 base
-# channels and its one IFSSM block in the bottleneck only (num_blocks (0, 0, 1)): an IFSSM block costs
-# memory traffic of many small ops at high resolution, more than FLOPs. Measured CPU time of one 256 x 256 search
-# crop, 1 thread: num_blocks (1, 1, 1) 210 ms, (0, 1, 1) 94 ms, (0, 0, 1) 30 ms; the tracking network is 31 ms.
+# Same structure, sized for real time on 2 CPU cores. The visual stem is NanoTrack v3's tracking-trained
+# MobileNetV3 (96 channels at stride 16: template 8x8, search 16x16 tokens, as Vim-S's patches), because
+# an encoder learned from the few real sequences reachable here does not generalise (AUC 0.05 on real video);
+# pixel-wise matching hands the Vim layers the template-search similarity from the first step. The
+# byte-level tokenizer keeps the language embedding tiny (264 x 128); no pretrained language model exists at
+# this size, so the language encoder is trained. The enhancer keeps the estimator and the restorer U-Net,
+# with 4 base channels and its one IFSSM block in the bottleneck only (num_blocks (0, 0, 1)): an IFSSM block
+# costs memory traffic of many small ops at high resolution, more than FLOPs.
 TINY = ModelConfig(
     preset="tiny",
+    stem="nanotrack_v3",
+    match="pixelwise",
     embed_dim=96,
     depth=4,
     d_state=8,
@@ -114,7 +133,7 @@ TINY = ModelConfig(
     freeze_language=False,
     tokenizer="byte",
     cmm_d_state=8,
-    head_channels=32,
+    head_channels=64,
     mlle_n_feat=4,
     mlle_num_blocks=(0, 0, 1),
     mlle_d_state=4,

@@ -1,7 +1,8 @@
 """Vision Mamba (Vim) encoder over the joint [template; search] token sequence, and the Vim-S loader.
 
-As in Mamba_FETrack (MambaTrack's code base): one shared 16x16 patch embedding, separate learned position
-embeddings for template (8x8) and search (16x16), no cls token, one bidirectional scan over the 320 tokens.
+As in Mamba_FETrack (MambaTrack's code base): one shared stem (Vim-S's 16x16 patch embedding in the paper's
+preset), separate learned position embeddings for template (8x8) and search (16x16), no cls token, one
+bidirectional scan over the 320 tokens.
 """
 from __future__ import annotations
 
@@ -15,30 +16,24 @@ from torch import Tensor, nn
 
 from .mamba import BiMambaMixer, Block, RMSNorm, init_mamba_weights, run_blocks
 from .presets import ModelConfig
+from .stems import PatchStem, PixelwiseMatch, build_stem
 from .weights_io import CheckpointError, load_into, read_file, state_dict_from
 
 log = logging.getLogger(__name__)
 
 
-class PatchEmbed(nn.Module):
-    """Non-overlapping patches -> tokens (timm/Vim `PatchEmbed`, key `patch_embed.proj`)."""
-
-    def __init__(self, patch: int, dim: int) -> None:
-        super().__init__()
-        self.proj = nn.Conv2d(3, dim, kernel_size=patch, stride=patch)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.proj(x).flatten(2).transpose(1, 2)
-
-
 class VisionMambaEncoder(nn.Module):
-    """H_z, H_x = Vim([patch(z) + pos_z; patch(x) + pos_x]); returns all Nz + Nx normed tokens."""
+    """H_z, H_x = Vim([stem(z) + pos_z; stem(x) + pos_x (+ match(z, x))]); returns all Nz + Nx normed tokens.
 
-    def __init__(self, config: ModelConfig) -> None:
+    The stem (``stems.build_stem``) and the optional matching aid are built by ``build_model`` and passed in.
+    """
+
+    def __init__(self, config: ModelConfig, stem: nn.Module, match: nn.Module | None = None) -> None:
         super().__init__()
         dim = config.embed_dim
         self.num_template_tokens = config.num_template_tokens
-        self.patch_embed = PatchEmbed(config.stride, dim)
+        self.stem = stem
+        self.match = match
         self.pos_embed_z = nn.Parameter(torch.zeros(1, config.num_template_tokens, dim))
         self.pos_embed_x = nn.Parameter(torch.zeros(1, config.num_search_tokens, dim))
         # Vim's inter_dpr: rates rise linearly to drop_path; block i gets rate i-1 (it drops the incoming add)
@@ -53,17 +48,28 @@ class VisionMambaEncoder(nn.Module):
 
     def _init_weights(self, depth: int) -> None:
         """Vim: lecun-normal patch conv, trunc-normal(.02) position embeddings, mamba init for the layers."""
-        fan_in = self.patch_embed.proj.weight[0].numel()
-        nn.init.trunc_normal_(self.patch_embed.proj.weight, std=math.sqrt(1.0 / fan_in) / 0.87962566103423978)
-        nn.init.zeros_(self.patch_embed.proj.bias)
+        if isinstance(self.stem, PatchStem):
+            proj = self.stem.proj
+            nn.init.trunc_normal_(proj.weight, std=math.sqrt(1.0 / proj.weight[0].numel()) / 0.87962566103423978)
+            nn.init.zeros_(proj.bias)
         nn.init.trunc_normal_(self.pos_embed_z, std=0.02)
         nn.init.trunc_normal_(self.pos_embed_x, std=0.02)
         init_mamba_weights(self.layers, depth)
 
     def forward(self, template: Tensor, search: Tensor) -> Tensor:
-        z = self.patch_embed(template) + self.pos_embed_z
-        x = self.patch_embed(search) + self.pos_embed_x
+        """RGB crops in [0, 1]; the stem normalises them as it needs."""
+        feat_z, feat_x = self.stem(template), self.stem(search)
+        z = feat_z.flatten(2).transpose(1, 2) + self.pos_embed_z
+        x = feat_x.flatten(2).transpose(1, 2) + self.pos_embed_x
+        if self.match is not None:
+            x = x + self.match(feat_z, feat_x)
         return run_blocks(self.layers, self.norm_f, torch.cat([z, x], dim=1))
+
+
+def build_encoder(config: ModelConfig) -> VisionMambaEncoder:
+    """The encoder with the stem and matching aid ``config`` names (freshly initialised)."""
+    match = PixelwiseMatch(config.num_template_tokens, config.embed_dim) if config.match == "pixelwise" else None
+    return VisionMambaEncoder(config, build_stem(config.stem, config.stride, config.embed_dim), match)
 
 
 def _patch_grid(pos_embed: Tensor, path: str | Path) -> Tensor:
@@ -102,6 +108,9 @@ def load_vim_weights(model: nn.Module, path: str | Path) -> None:
     encoder = getattr(model, "backbone", model)
     if not isinstance(encoder, VisionMambaEncoder):
         raise TypeError(f"load_vim_weights: expected a MambaTrack or VisionMambaEncoder, got {type(model).__name__}")
+    if not isinstance(encoder.stem, PatchStem):
+        raise TypeError(f"load_vim_weights: Vim's patch embedding needs the 'patch' stem, this model has "
+                        f"{type(encoder.stem).__name__}")
     state = state_dict_from(read_file(path), path, keys=("model",))
     if "pos_embed" not in state:
         raise CheckpointError(f"{path}: no 'pos_embed' key; is this a Vim checkpoint?")
@@ -114,7 +123,9 @@ def load_vim_weights(model: nn.Module, path: str | Path) -> None:
                 mapped[key] = value
             else:
                 skipped.append(key)
-        elif key.startswith(("patch_embed.", "norm_f.")):
+        elif key.startswith("patch_embed."):
+            mapped["stem." + key.removeprefix("patch_embed.")] = value
+        elif key.startswith("norm_f."):
             mapped[key] = value
         elif key != "pos_embed":
             skipped.append(key)

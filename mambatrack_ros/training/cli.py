@@ -14,18 +14,20 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, load_matching, read_checkpoint, \
+    save_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
 from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
     enhance_uint8, held_out_pairs, image_scores
-from mambatrack_ros.training.distill import FeatureDistillation, NanoTrackTeacher
+from mambatrack_ros.training.distill import StemDistillation
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
-from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2
+from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, stem_schedule
 
 log = logging.getLogger("mambatrack_ros.training")
 
@@ -71,11 +73,15 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--dark-prob", type=float, default=0.5, help="share of daylight pairs darkened")
     trk.add_argument("--enhance-prob", type=float, default=0.0,
                      help="share of night pairs passed through the frozen enhancer")
-    trk.add_argument("--distill", default="", metavar="DIR",
-                     help="NanoTrack v2 ONNX folder: distil its backbone features into the encoder (day crops only)")
+    trk.add_argument("--distill", default="", metavar="PTH",
+                     help="nanotrackv3.pth: the day teacher whose stem features the student's stem learns on "
+                          "darkened crops (pairs with a daylight original only)")
     trk.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
-    trk.add_argument("--distill-layer", type=int, default=-1,
-                     help="encoder layer (0-based) whose tokens are distilled; -1: the middle one")
+    trk.add_argument("--stem-weights", default="", metavar="PTH",
+                     help="nanotrackv3.pth: load the pretrained stem (presets with the nanotrack_v3 stem)")
+    trk.add_argument("--stem-freeze-steps", type=int, default=0, help="steps with the stem frozen at the start")
+    trk.add_argument("--stem-lr-mult", type=float, default=TrainConfig().stem_lr_mult,
+                     help="the stem's lr factor once it trains")
     trk.add_argument("--val", action="append", default=[], metavar="PATH",
                      help="sequences to score OPE AUC on during training (synthetic cache or sequence folders)")
     trk.add_argument("--val-frames", type=int, default=0, help="score only the first N frames (0: all)")
@@ -112,15 +118,24 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,
                        dark_prob=getattr(args, "dark_prob", 0.0), enhance_prob=getattr(args, "enhance_prob", 0.0),
                        distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
-                       distill_layer=getattr(args, "distill_layer", -1), val_every=args.val_every)
+                       stem_weights=getattr(args, "stem_weights", ""),
+                       stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
+                       stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every)
 
 
 def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
+    """The resumed model, or the preset built fresh, warm-started from --init and given the --stem-weights."""
     if resumed is not None:
         return resumed
+    model = build_model(get_preset(cfg.preset))
     if cfg.init:
-        return load_checkpoint(cfg.init, device=str(device), expect_preset=cfg.preset)
-    return build_model(get_preset(cfg.preset))
+        load_matching(model, cfg.init)
+    if cfg.stem_weights:
+        if not isinstance(model.backbone.stem, NanoTrackStem):
+            raise ValueError(f"--stem-weights: preset {cfg.preset!r} has the {model.config.stem!r} stem, "
+                             "not nanotrack_v3")
+        load_nanotrack_stem(model.backbone.stem, cfg.stem_weights)
+    return model.to(device)
 
 
 def _resume_path(args: argparse.Namespace) -> str:
@@ -169,21 +184,18 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
     val_cfg = TrackerConfig(enhance_mode=args.val_enhance)
     pair_cfg = PairConfig(dark_prob=cfg.dark_prob)
 
-    teacher = NanoTrackTeacher(cfg.distill) if cfg.distill else None
-
     def build(resumed: nn.Module | None, d: Dist) -> Stage:
         model = _initial_model(cfg, resumed, d.device)
         model.requires_grad_(True)
         freeze_for_stage2(model)
         validate = (lambda m: validate_tracker(m, val_clips, args.val_frames, val_cfg)) if val_clips else None
-        distill = None
-        if teacher is not None:
-            depth = len(model.backbone.layers)
-            layer = depth // 2 - 1 if cfg.distill_layer < 0 else cfg.distill_layer
-            distill = FeatureDistillation(teacher, model.config.embed_dim, layer).to(d.device)
+        distill = StemDistillation(cfg.distill, model.config.embed_dim).to(d.device) if cfg.distill else None
         objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight)
+        freeze = cfg.stem_freeze_steps > 0
         return Stage(model, objective, PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed,
-                                                   keep_day=distill is not None), validate, "auc", aux=distill)
+                                                   keep_day=distill is not None), validate, "auc", aux=distill,
+                     at_step=stem_schedule(model, cfg.stem_freeze_steps) if freeze else None,
+                     scheduled=("model.backbone.stem.",) if freeze else ())
     return build
 
 

@@ -56,9 +56,11 @@ class TrainConfig:
     init: str = ""  # checkpoint to start from (weights only; e.g. the stage-1 enhancer)
     dark_prob: float = 0.5
     enhance_prob: float = 0.0  # stage 2: share of night crops passed through the frozen enhancer
-    distill: str = ""  # stage 2: NanoTrack ONNX folder of the feature-distillation teacher ("" = off)
+    distill: str = ""  # stage 2: nanotrackv3.pth, the day teacher of the stem distillation ("" = off)
     distill_weight: float = 1.0
-    distill_layer: int = -1  # encoder layer whose tokens are distilled (-1: the middle one)
+    stem_weights: str = ""  # nanotrackv3.pth: the pretrained stem of a model built fresh or from --init
+    stem_freeze_steps: int = 0  # steps with the pretrained stem frozen
+    stem_lr_mult: float = 0.1  # the stem's lr factor once it trains (NanoTrack: 0.1 for its backbone)
     val_every: int = 0  # steps between validations (0: only at the end)
 
     def to_dict(self) -> dict[str, Any]:
@@ -95,18 +97,23 @@ def teardown_distributed() -> None:
         dist.destroy_process_group()
 
 
-def param_groups(model: nn.Module, cfg: TrainConfig) -> list[dict]:
-    """AdamW groups: backbone at `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D
-    (Mamba's convention); frozen parameters left out."""
-    groups: dict[tuple[bool, bool], list[nn.Parameter]] = {}
+def param_groups(model: nn.Module, cfg: TrainConfig, scheduled: tuple[str, ...] = ()) -> list[dict]:
+    """AdamW groups: the visual stem at `lr * stem_lr_mult`, the rest of the backbone at
+    `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D (Mamba's convention).
+
+    Frozen parameters are left out, except those under a `scheduled` prefix: a stage unfreezes them later
+    (`Stage.at_step`), and AdamW skips a parameter while it has no gradient.
+    """
+    groups: dict[tuple[str, bool], list[nn.Parameter]] = {}
     for name, p in model.named_parameters():
-        if not p.requires_grad:
+        if not p.requires_grad and not (scheduled and name.startswith(scheduled)):
             continue
         no_decay = p.ndim <= 1 or name.endswith(("A_log", ".D", "A_b_log", ".D_b")) or "pos_embed" in name
-        groups.setdefault(("backbone" in name, no_decay), []).append(p)
-    return [{"params": ps, "lr": cfg.lr * (cfg.backbone_lr_mult if bb else 1.0),
-             "weight_decay": 0.0 if nd else cfg.weight_decay, "name": f"{'backbone' if bb else 'rest'}"
-             f"{'/no_decay' if nd else ''}"} for (bb, nd), ps in sorted(groups.items())]
+        part = "stem" if ".backbone.stem." in f".{name}" else "backbone" if "backbone" in name else "rest"
+        groups.setdefault((part, no_decay), []).append(p)
+    mult = {"stem": cfg.stem_lr_mult, "backbone": cfg.backbone_lr_mult, "rest": 1.0}
+    return [{"params": ps, "lr": cfg.lr * mult[part], "weight_decay": 0.0 if nd else cfg.weight_decay,
+             "name": f"{part}{'/no_decay' if nd else ''}"} for (part, nd), ps in sorted(groups.items())]
 
 
 def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.StepLR:
@@ -159,6 +166,8 @@ class Stage:
     validate: Callable[[nn.Module], dict[str, float]] | None = None
     select_metric: str = ""  # higher is better; the best checkpoint is kept as best.pt
     aux: nn.Module | None = None  # trained alongside but not part of the model (a distillation head)
+    at_step: Callable[[int], None] | None = None  # called before each step (e.g. unfreezes the stem)
+    scheduled: tuple[str, ...] = ()  # parameter prefixes that `at_step` may unfreeze (in the optimiser)
 
 
 def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[nn.Module, dict]:
@@ -208,7 +217,8 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     module = stage.module
     if d.world > 1:
         module = DistributedDataParallel(module, device_ids=[d.device.index] if d.device.type == "cuda" else None)
-    opt = torch.optim.AdamW(param_groups(stage.module, cfg), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(param_groups(stage.module, cfg, stage.scheduled), lr=cfg.lr,
+                            weight_decay=cfg.weight_decay)
     sched = make_scheduler(opt, cfg)
     use_amp = cfg.amp and d.device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
@@ -266,6 +276,8 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
                                 save("last.pt"))
                 teardown_distributed()
                 raise Interrupted(stop.signal)
+            if stage.at_step is not None:
+                stage.at_step(step)
             batch = next(batches)
             with torch.autocast(device_type=d.device.type, dtype=torch.float16, enabled=use_amp):
                 loss, stats = module(batch)

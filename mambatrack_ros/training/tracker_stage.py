@@ -12,7 +12,7 @@ from torch import nn
 from mambatrack_ros.model.losses import generate_heatmap, tracking_loss
 from mambatrack_ros.model.mambatrack import MambaTrack
 from mambatrack_ros.tracking.tracker import TrackerConfig
-from mambatrack_ros.training.distill import FeatureDistillation
+from mambatrack_ros.training.distill import StemDistillation
 
 
 def xywh_to_cxcywh(box: torch.Tensor) -> torch.Tensor:
@@ -26,17 +26,32 @@ def freeze_for_stage2(model: MambaTrack) -> None:
         model.language.requires_grad_(False)
 
 
+def stem_schedule(model: MambaTrack, freeze_steps: int):
+    """A per-step hook: the pretrained stem is frozen for the first ``freeze_steps`` steps (the new layers
+    learn to read it first, as NanoTrack froze its backbone for 10 of 50 epochs), then trained."""
+    def at_step(step: int) -> None:
+        trainable = step >= freeze_steps
+        if next(model.backbone.stem.parameters()).requires_grad != trainable:
+            model.backbone.stem.requires_grad_(trainable)
+    return at_step
+
+
 class TrackerObjective(nn.Module):
     """Batch -> (loss, stats). Prompts are encoded inside forward, so DDP sees the language branch's use."""
 
     def __init__(self, model: MambaTrack, enhance_prob: float = 0.0,
                  enhance_threshold: float = TrackerConfig().enhance_threshold,
-                 distill: FeatureDistillation | None = None, distill_weight: float = 1.0):
+                 distill: StemDistillation | None = None, distill_weight: float = 1.0):
         super().__init__()
         self.model, self.enhance_prob, self.enhance_threshold = model, enhance_prob, enhance_threshold
         self.distill, self.distill_weight = distill, distill_weight
-        if distill is not None:
-            distill.attach(model.backbone.layers)
+        self._stem_out: list[torch.Tensor] = []
+        if distill is not None:  # the student's stem maps, template then search, of the forward just run
+            model.backbone.stem.register_forward_hook(self._keep_stem_output)
+
+    def _keep_stem_output(self, module: nn.Module, args: tuple, out: torch.Tensor) -> None:
+        if module.training:  # not during validation, which runs thousands of frames between steps
+            self._stem_out.append(out)
 
     def text_features(self, prompts: list[str], device: torch.device) -> torch.Tensor:
         """One batched encoding of the distinct prompts, gathered back to batch order."""
@@ -60,6 +75,7 @@ class TrackerObjective(nn.Module):
             pick = dark & (torch.rand(len(search), device=device) < self.enhance_prob)
             template, search = self.maybe_enhance(template, pick), self.maybe_enhance(search, pick)
         text = self.text_features(list(batch["prompt"]), device)
+        self._stem_out.clear()
         out = self.model(template, search, text)
         box = batch["box"].to(device)
         cfg = self.model.config
@@ -67,7 +83,8 @@ class TrackerObjective(nn.Module):
         loss, stats = tracking_loss(out, xywh_to_cxcywh(box), heatmap)
         stats = {k: float(v) for k, v in stats.items()}
         if self.distill is not None:
-            distill = self.distill.loss(batch["template_day"], batch["search_day"], batch["has_day"])
+            distill = self.distill.loss(self._stem_out, [batch["template_day"], batch["search_day"]],
+                                        batch["has_day"])
             loss = loss + self.distill_weight * distill
             stats["Loss/distill"] = float(distill.detach())
         return loss, stats
