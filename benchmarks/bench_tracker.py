@@ -1,9 +1,11 @@
 """Per-frame latency of ``Tracker.update`` on real frames, per preset, enhancer off and on.
 
-    .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--frames 30] [--device cpu]
+    .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--frames 30] [--device cpu] \
+        [--mlle-scale S]
 
 Uses the committed weights of a preset when present, else random weights of the same architecture (the
-latency does not depend on the weight values; the table says which). Frames come from
+latency does not depend on the weight values; the table says which). `--mlle-scale` runs the enhancer at
+that `mlle_scale` instead of the checkpoint's own (same weights). Frames come from
 ``../shared/data/tracking/<sequence>`` (the script exits with a message when it is absent); the tracker is
 started on the sequence's first ground-truth box. Torch runs on 2 threads, like the target machine.
 """
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 from mambatrack_ros.model.checkpoint import load_checkpoint
-from mambatrack_ros.model.mambatrack import build_model
+from mambatrack_ros.model.mambatrack import build_model, with_mlle_scale
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.tracking import Tracker, TrackerConfig
 
@@ -60,6 +62,7 @@ def main() -> int:
     parser.add_argument("--sequence", default="uav123_10fps_boat1")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--mlle-scale", type=int, default=0, help="enhancer mlle_scale (0: the checkpoint's)")
     args = parser.parse_args()
     sequence = DATA / args.sequence
     if not sequence.is_dir():
@@ -69,13 +72,15 @@ def main() -> int:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads, "
           f"load average {load} (on a shared machine the figures scale with it)\n")
-    print("| preset | weights | device | enhancer | frames | mean ms | median ms | p90 ms | fps | "
+    print("| preset | weights | device | mlle_scale | enhancer | frames | mean ms | median ms | p90 ms | fps | "
           + " | ".join(f"{s} ms" for s in STAGES) + " |")
-    print("|" + "---|" * (9 + len(STAGES)))
+    print("|" + "---|" * (10 + len(STAGES)))
     for preset in args.presets:
         count = args.frames if preset != "paper" else max(3, args.frames // 3)
         frames, box = load_frames(sequence, 1 + args.warmup + count)
         model, weights = load_model(preset, "cpu")
+        if args.mlle_scale:
+            model = with_mlle_scale(model, args.mlle_scale)
         for mode in ("never", "always"):
             tracker = Tracker(TrackerConfig(device=args.device, enhance_mode=mode), model=model)
             timings = run(tracker, frames, box, args.warmup)
@@ -83,7 +88,8 @@ def main() -> int:
             p90 = totals[min(len(totals) - 1, int(0.9 * len(totals)))]
             mean = statistics.fmean(totals)
             stages = " | ".join(f"{statistics.fmean(t[s] for t in timings):.1f}" for s in STAGES)
-            print(f"| {preset} | {weights} | {tracker.device} | {'on' if mode == 'always' else 'off'} | "
+            print(f"| {preset} | {weights} | {tracker.device} | {model.config.mlle_scale} | "
+                  f"{'on' if mode == 'always' else 'off'} | "
                   f"{len(totals)} | {mean:.1f} | {statistics.median(totals):.1f} | {p90:.1f} | "
                   f"{1e3 / mean:.1f} | {stages} |", flush=True)
     return 0

@@ -102,3 +102,11 @@ class MambaTrack(nn.Module):
 
 def build_model(config: ModelConfig) -> MambaTrack:
     return MambaTrack(config)
+
+
+def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:
+    """A copy of `model` (same weights, eval mode) whose enhancer runs at `mlle_scale=scale`: compares the
+    cheap path with the full one on one checkpoint, e.g. one stored before the field existed."""
+    out = build_model(model.config.replace(mlle_scale=scale))
+    out.load_state_dict(model.state_dict())
+    return out.to(next(model.parameters()).device).eval()

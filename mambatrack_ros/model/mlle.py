@@ -8,8 +8,14 @@ Key names follow RetinexMamba's so its weights load with a rename. Choices where
 - RetinexMamba gives each decoder level the state size of the level below it (a side effect of when it
   halves d_state); here both halves of a level share one d_state (16 / 32 / 64 for n_feat 40).
 - Any input size: padded (replicate) to a multiple of 4 and cropped back.
+- `mlle_scale` s > 1 (a speed choice, not the paper's): the estimator and the restorer run on the crop
+  area-downscaled s times; their light-up map L and restorer residual are upsampled (bilinear) and applied
+  to the full-resolution crop, I_en = I * (1 + up(L)) + up(DR). Retinex-style illumination is smooth, so it
+  survives the round trip; the crop's own detail is kept at full resolution. s = 1 is the paper's path.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
@@ -192,7 +198,7 @@ class IlluminationEstimator(nn.Module):
 
 class Restorer(nn.Module):
     """Damage restorer: 3x3 embed; 2 x (IFSSM, 4x4/2 conv on features and on F_lu); IFSSM bottleneck;
-    2 x (2x2 deconv, concat skip, 1x1, IFSSM); 3x3 out; + I_lu."""
+    2 x (2x2 deconv, concat skip, 1x1, IFSSM); 3x3 out: the residual the caller adds to I_lu."""
 
     def __init__(self, n_feat: int, num_blocks: tuple[int, int, int], d_state: int, expand: int,
                  ffn_mult: int) -> None:
@@ -233,7 +239,7 @@ class Restorer(nn.Module):
         for up, fuse, block in self.decoder_layers:
             fea = fuse(torch.cat([up(fea), skips.pop()], dim=1))
             fea = block(fea, illus.pop())
-        return self.mapping(fea) + x
+        return self.mapping(fea)
 
 
 class MLLE(nn.Module):
@@ -241,17 +247,29 @@ class MLLE(nn.Module):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
+        self.scale = config.mlle_scale
         self.estimator = IlluminationEstimator(config.mlle_n_feat)
         self.restorer = Restorer(config.mlle_n_feat, config.mlle_num_blocks, config.mlle_d_state,
                                  config.mlle_expand, config.mlle_ffn_mult)
 
-    def forward(self, img: Tensor) -> Tensor:
-        """img (B, 3, H, W) in [0, 1], any H, W -> enhanced (B, 3, H, W)."""
+    def maps(self, img: Tensor) -> tuple[Tensor, Tensor]:
+        """(L, DR residual) of img (B, 3, H, W), any H, W: I_en = img * L + img + residual."""
         h, w = img.shape[-2:]
         ph, pw = (-h) % 4, (-w) % 4
         if ph or pw:
             img = F.pad(img, (0, pw, 0, ph), mode="replicate")
         illu_fea, illu_map = self.estimator(img)
-        lit = img * illu_map + img
-        return self.restorer(lit, illu_fea)[..., :h, :w]
+        residual = self.restorer(img * illu_map + img, illu_fea)
+        return illu_map[..., :h, :w], residual[..., :h, :w]
 
+    def forward(self, img: Tensor) -> Tensor:
+        """img (B, 3, H, W) in [0, 1], any H, W -> enhanced (B, 3, H, W)."""
+        if self.scale == 1:
+            illu_map, residual = self.maps(img)
+        else:
+            size = img.shape[-2:]
+            small = F.interpolate(img, size=[math.ceil(n / self.scale) for n in size], mode="area")
+            both = F.interpolate(torch.cat(self.maps(small), dim=1), size=size, mode="bilinear",
+                                 align_corners=False)
+            illu_map, residual = both.chunk(2, dim=1)
+        return img * illu_map + img + residual

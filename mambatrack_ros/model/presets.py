@@ -45,6 +45,9 @@ class ModelConfig:
     mlle_d_state: int = 16
     mlle_expand: int = 2
     mlle_ffn_mult: int = 4
+    # 1: enhance at full crop resolution (the paper); s > 1: estimate on the crop downscaled s times and
+    # apply the upsampled light-up map and residual at full resolution (see model/mlle.py)
+    mlle_scale: int = 1
 
     def __post_init__(self) -> None:
         for name in ("template_size", "search_size"):
@@ -57,6 +60,9 @@ class ModelConfig:
         if self.mlle_n_feat % 4:
             raise ValueError(f"ModelConfig.mlle_n_feat={self.mlle_n_feat} must be a multiple of 4 "
                              "(the estimator's 5x5 conv has 4 groups)")
+        if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
+            raise ValueError(f"ModelConfig.mlle_scale={self.mlle_scale!r} must be an integer >= 1 "
+                             "(1: full resolution)")
         if self.tokenizer not in ("gpt-neox-20b", "byte"):
             raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
 
@@ -102,6 +108,8 @@ PAPER = ModelConfig()
 # channels and its one IFSSM block in the bottleneck only (num_blocks (0, 0, 1)): an IFSSM block costs
 # memory traffic of many small ops at high resolution, more than FLOPs. Measured CPU time of one 256 x 256 search
 # crop, 1 thread: num_blocks (1, 1, 1) 210 ms, (0, 1, 1) 94 ms, (0, 0, 1) 30 ms; the tracking network is 31 ms.
+# mlle_scale 4 runs that enhancer on a 64 x 64 copy of the search crop and applies its light-up map and
+# residual at 256 x 256: 5 ms against 22 ms at full resolution (benchmarks/bench_mlle.py).
 TINY = ModelConfig(
     preset="tiny",
     embed_dim=96,
@@ -120,6 +128,7 @@ TINY = ModelConfig(
     mlle_d_state=4,
     mlle_expand=1,
     mlle_ffn_mult=2,
+    mlle_scale=4,
 )
 
 PRESETS: dict[str, ModelConfig] = {"paper": PAPER, "tiny": TINY}
