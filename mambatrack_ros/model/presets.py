@@ -53,6 +53,9 @@ class ModelConfig:
     mlle_d_state: int = 16
     mlle_expand: int = 2
     mlle_ffn_mult: int = 4
+    # 1: enhance at full crop resolution (the paper); s > 1: estimate on the crop downscaled s times and
+    # apply the upsampled light-up map and residual at full resolution (see model/mlle.py)
+    mlle_scale: int = 1
 
     def __post_init__(self) -> None:
         for name in ("template_size", "search_size"):
@@ -72,6 +75,9 @@ class ModelConfig:
                              f"embed_dim={self.embed_dim}, stride={self.stride}")
         if self.match not in MATCHES:
             raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
+        if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
+            raise ValueError(f"ModelConfig.mlle_scale={self.mlle_scale!r} must be an integer >= 1 "
+                             "(1: full resolution)")
         if self.tokenizer not in ("gpt-neox-20b", "byte"):
             raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
 
@@ -119,6 +125,8 @@ PAPER = ModelConfig()
 # this size, so the language encoder is trained. The enhancer keeps the estimator and the restorer U-Net,
 # with 4 base channels and its one IFSSM block in the bottleneck only (num_blocks (0, 0, 1)): an IFSSM block
 # costs memory traffic of many small ops at high resolution, more than FLOPs.
+# mlle_scale 4 runs that enhancer on a 64 x 64 copy of the search crop and applies its light-up map and
+# residual at 256 x 256: 5 ms against 22 ms at full resolution (benchmarks/bench_mlle.py).
 TINY = ModelConfig(
     preset="tiny",
     stem="nanotrack_v3",
@@ -139,6 +147,7 @@ TINY = ModelConfig(
     mlle_d_state=4,
     mlle_expand=1,
     mlle_ffn_mult=2,
+    mlle_scale=4,
 )
 
 PRESETS: dict[str, ModelConfig] = {"paper": PAPER, "tiny": TINY}

@@ -34,8 +34,8 @@ class StemDistillation(nn.Module):
         ``student_feats``: the student stem's maps of the training crops, ``(B, C, h, w)`` each;
         ``day_crops``: the same crops before darkening, ``(B, H, W, 3)`` uint8 RGB.
         """
-        if not use.any():
-            return sum(f.sum() for f in student_feats) * 0.0  # the same graph on batches without day crops
+        if not use.any() or not student_feats[0].requires_grad:  # no day crop, or the stem is frozen for now
+            return sum(f.sum() for f in student_feats) * 0.0  # the same graph on every batch (DDP)
         idx = use.nonzero().flatten()
         teacher = self._teacher[0].to(student_feats[0].device)
         distances = []
