@@ -87,10 +87,18 @@ def load_checkpoint(name_or_path: str | Path, device: str | torch.device = "cpu"
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad config: {exc}") from exc
     model = build_model(config)
-    load_into(model, payload["model"], path, f"{config.preset} model")
+    load_into(model, _renamed(payload), path, f"{config.preset} model")
     model = model.to(device).eval()
     log.info("loaded %s checkpoint %s", config.preset, path)
     return model
+
+
+def _renamed(payload: dict[str, Any]) -> dict[str, Any]:
+    """Files written before the stem seam (no ``stem`` in their config) call the patch stem ``patch_embed``."""
+    state = payload["model"]
+    if "stem" in payload["config"]:
+        return state
+    return {k.replace("backbone.patch_embed.", "backbone.stem.", 1): v for k, v in state.items()}
 
 
 def load_matching(model: MambaTrack, name_or_path: str | Path) -> list[str]:
@@ -100,7 +108,7 @@ def load_matching(model: MambaTrack, name_or_path: str | Path) -> list[str]:
     Returns the model's keys that were not filled (logged with the file's keys left unused).
     """
     path = resolve_checkpoint(name_or_path)
-    state = read_checkpoint(path)["model"]
+    state = _renamed(read_checkpoint(path))
     own = model.state_dict()
     fits = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     with torch.no_grad():

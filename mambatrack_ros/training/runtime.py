@@ -216,7 +216,9 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     stage.model.to(d.device)
     module = stage.module
     if d.world > 1:
-        module = DistributedDataParallel(module, device_ids=[d.device.index] if d.device.type == "cuda" else None)
+        # parameters that `at_step` freezes and unfreezes get no gradient part of the time
+        module = DistributedDataParallel(module, device_ids=[d.device.index] if d.device.type == "cuda" else None,
+                                         find_unused_parameters=bool(stage.scheduled))
     opt = torch.optim.AdamW(param_groups(stage.module, cfg, stage.scheduled), lr=cfg.lr,
                             weight_decay=cfg.weight_decay)
     sched = make_scheduler(opt, cfg)
