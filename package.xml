@@ -24,6 +24,10 @@
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- Optional: the `tokenizers` pip package (real GPT-NeoX tokenizer); without it a built-in one is used. -->
+  <!-- Only for the NanoTrack v3 evaluation peer (mambatrack-eval nano3), which also needs the `onnx` pip
+       package (no rosdep key); the node never imports either. -->
+  <exec_depend>python3-onnxruntime-pip</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
 
   <test_depend>geometry_msgs</test_depend>
   <test_depend>python3-pytest</test_depend>

@@ -16,7 +16,7 @@ setup(
         (f"share/{PACKAGE}/params", glob("params/*.yaml") + glob("params/*.xml")),
     ],
     install_requires=["setuptools", "numpy", "opencv-python-headless", "rosbags", "torch"],
-    extras_require={"tokenizer": ["tokenizers"], "test": ["pytest"]},
+    extras_require={"tokenizer": ["tokenizers"], "test": ["pytest"], "nanotrack3": ["onnxruntime", "onnx", "pyyaml"]},
     zip_safe=False,
     maintainer="mambatrack_ros developers",
     maintainer_email="mambatrack-ros@example.invalid",

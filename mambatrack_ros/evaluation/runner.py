@@ -143,7 +143,7 @@ def _tracker_for(spec: TrackerSpec) -> SequenceTracker:
             import torch
 
             torch.set_num_threads(_worker_threads)
-        _worker_trackers[spec] = build_tracker(spec)
+        _worker_trackers[spec] = build_tracker(spec, threads=_worker_threads)
     return _worker_trackers[spec]
 
 

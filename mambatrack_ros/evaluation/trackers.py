@@ -5,8 +5,10 @@ Specs (``parse_tracker_spec``):
 * ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,language=on|off][,device=auto|cpu|cuda][,name=LABEL]``
   — ours; CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path;
   ``language=off`` ignores the sequences' prompts (the no-language ablation).
-* ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
+* ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack v2 ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
+* ``nano3[:DIR]`` — NanoTrack v3 (``nanotrack3.NanoTrack3``, onnxruntime) with the ONNX pair and
+  ``config*.yaml`` found in DIR (default: ``$NANOTRACK3_DIR``); needs the onnxruntime and onnx packages.
 * ``mil`` — ``cv2.TrackerMIL``; ``csrt``, ``kcf`` — need ``opencv-contrib-python``.
 * ``results:DIR[,name=LABEL]`` — per-sequence result files ``DIR/<seq>.txt`` (comma or tab x,y,w,h) of any
   other tracker; nothing is run.
@@ -26,9 +28,12 @@ from typing import Protocol
 import cv2
 import numpy as np
 
+from mambatrack_ros.evaluation.nanotrack3 import NanoTrack3, NanoTrackConfig, onnxruntime_version
+
 log = logging.getLogger(__name__)
 Box = tuple[float, float, float, float]
 _OPENCV_KINDS = ("nano", "mil", "csrt", "kcf")
+_NANO_DIR_ENV = {"nano": ("NANOTRACK_DIR", "v2"), "nano3": ("NANOTRACK3_DIR", "v3")}
 _ENHANCE = ("auto", "always", "never")
 _OPENCV_SEED = 20250101
 
@@ -43,7 +48,7 @@ class SequenceTracker(Protocol):
 
 @dataclass(frozen=True)
 class TrackerSpec:
-    kind: str  # "mambatrack", "nano", "mil", "csrt", "kcf", "results"
+    kind: str  # "mambatrack", "nano", "nano3", "mil", "csrt", "kcf", "results"
     target: str = ""  # checkpoint, ONNX folder or results folder
     enhance: str = "auto"
     device: str = "auto"
@@ -61,7 +66,7 @@ class TrackerSpec:
                     + ("" if self.language else "-nolang"))
         if self.kind == "results":
             return Path(self.target).name
-        return {"nano": "NanoTrack", "mil": "MIL", "csrt": "CSRT", "kcf": "KCF"}[self.kind]
+        return {"nano": "NanoTrack", "nano3": "NanoTrack-v3", "mil": "MIL", "csrt": "CSRT", "kcf": "KCF"}[self.kind]
 
     @property
     def runs(self) -> bool:
@@ -76,9 +81,9 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
     kind = kind.lower()
     if kind in ("ours", "mamba"):
         kind = "mambatrack"
-    if kind not in ("mambatrack", "results", *_OPENCV_KINDS):
+    if kind not in ("mambatrack", "results", "nano3", *_OPENCV_KINDS):
         raise ValueError(f"tracker spec {text!r}: unknown tracker {kind!r}; expected mambatrack[:CKPT], "
-                         "nano[:DIR], mil, csrt, kcf or results:DIR")
+                         "nano[:DIR], nano3[:DIR], mil, csrt, kcf or results:DIR")
     values = {"enhance": "auto", "device": "auto", "name": "", "language": "on"}
     for opt in options:
         key, sep, value = opt.partition("=")
@@ -92,23 +97,34 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
         raise ValueError(f"tracker spec {text!r}: language must be on or off, got {values['language']!r}")
     if kind == "results" and not target:
         raise ValueError(f"tracker spec {text!r}: results needs a folder, e.g. results:runs/SiamAPN")
-    if kind == "nano" and not target:
-        target = os.environ.get("NANOTRACK_DIR", "")
+    if kind in _NANO_DIR_ENV and not target:
+        target = os.environ.get(_NANO_DIR_ENV[kind][0], "")
     return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"],
                        values["language"] == "on")
 
 
-def nanotrack_files(folder: str | Path) -> tuple[Path, Path]:
-    """The (backbone, head) ONNX pair in ``folder``."""
+def nanotrack_files(folder: str | Path, kind: str = "nano") -> tuple[Path, Path]:
+    """The (backbone, head) ONNX pair in ``folder``; ``kind`` (nano, nano3) only words the errors."""
+    env, version = _NANO_DIR_ENV[kind]
     folder = Path(folder)
     if not str(folder) or not folder.is_dir():
-        raise FileNotFoundError(f"NanoTrack folder {str(folder)!r} not found: pass nano:DIR or set NANOTRACK_DIR "
-                                "to a folder with the backbone and head ONNX files")
+        raise FileNotFoundError(f"NanoTrack folder {str(folder)!r} not found: pass {kind}:DIR or set {env} "
+                                f"to a folder with the NanoTrack {version} backbone and head ONNX files")
     backbone = sorted(folder.glob("*backbone*.onnx"))
     head = sorted(folder.glob("*head*.onnx"))
     if not backbone or not head:
-        raise FileNotFoundError(f"{folder}: expected *backbone*.onnx and *head*.onnx (NanoTrack v2)")
+        raise FileNotFoundError(f"{folder}: expected *backbone*.onnx and *head*.onnx (NanoTrack {version})")
     return backbone[0], head[0]
+
+
+def nanotrack3_files(folder: str | Path) -> tuple[Path, Path, Path]:
+    """(backbone, head, config) of NanoTrack v3: the ONNX pair and the ``config*.yaml`` its loop reads."""
+    backbone, head = nanotrack_files(folder, "nano3")
+    configs = sorted(Path(folder).glob("config*.yaml"))
+    if not configs:
+        raise FileNotFoundError(f"{folder}: expected config*.yaml (NanoTrack v3's configv3.yaml: crop sizes, "
+                                "penalty_k, window influence, lr)")
+    return backbone, head, configs[0]
 
 
 def _int_rect(box: Box) -> tuple[int, int, int, int]:
@@ -188,9 +204,13 @@ class MambaTrackRunner:
         return tuple(float(v) for v in self._tracker.update(frame).box)  # type: ignore[return-value]
 
 
-def build_tracker(spec: TrackerSpec) -> SequenceTracker:
+def build_tracker(spec: TrackerSpec, threads: int | None = None) -> SequenceTracker:
+    """``threads`` caps onnxruntime's threads (nano3) in worker processes; None lets it use every core."""
     if spec.kind == "mambatrack":
         return MambaTrackRunner(spec)
+    if spec.kind == "nano3":
+        backbone, head, config = nanotrack3_files(spec.target)
+        return NanoTrack3(backbone, head, NanoTrackConfig.from_yaml(config), threads)
     if spec.kind in _OPENCV_KINDS:
         return OpenCVTracker(spec)
     raise ValueError(f"tracker {spec.name!r} ({spec.kind}) has result files only; it cannot be run")
@@ -214,14 +234,21 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()
         out["opencv"] = cv2.__version__
+    elif spec.kind == "nano3":
+        out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack3_files(spec.target))
+                                            ).hexdigest()
+        out["onnxruntime"] = onnxruntime_version()
     else:
         out["opencv"] = cv2.__version__
     return out
 
 
 def check_available(spec: TrackerSpec) -> None:
-    """Fail fast in the parent process (missing ONNX files, missing contrib, missing results folder)."""
+    """Fail fast in the parent process (missing ONNX files or packages, missing contrib, missing results folder)."""
     if spec.kind in _OPENCV_KINDS:
         _opencv_factory(spec)
+    elif spec.kind == "nano3":
+        NanoTrackConfig.from_yaml(nanotrack3_files(spec.target)[2])
+        onnxruntime_version()
     elif spec.kind == "results" and not Path(spec.target).is_dir():
         raise FileNotFoundError(f"results folder {spec.target!r} not found (expected <seq>.txt files)")
