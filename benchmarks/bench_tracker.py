@@ -1,11 +1,14 @@
-"""Per-frame latency of ``Tracker.update`` on real frames, per preset, enhancer off and on.
+"""Per-frame latency of ``Tracker.update`` on real frames, per preset, enhancer off and on; then the peers.
 
-    .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--frames 30] [--device cpu]
+    .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--peers nano nano3] [--frames 30]
 
 Uses the committed weights of a preset when present, else random weights of the same architecture (the
 latency does not depend on the weight values; the table says which). Frames come from
 ``../shared/data/tracking/<sequence>`` (the script exits with a message when it is absent); the tracker is
 started on the sequence's first ground-truth box. Torch runs on 2 threads, like the target machine.
+The peers are the evaluation's NanoTrack v2 (``nano``: ``cv2.TrackerNano``) and v3 (``nano3``: onnxruntime),
+timed through the same ``update`` that ``mambatrack-eval`` calls (RGB frame in, box out), with OpenCV and
+onnxruntime on the same thread count; a peer whose files or packages are missing is reported as skipped.
 """
 from __future__ import annotations
 
@@ -13,12 +16,14 @@ import argparse
 import os
 import statistics
 import sys
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from mambatrack_ros.evaluation.trackers import build_tracker, check_available, parse_tracker_spec
 from mambatrack_ros.model.checkpoint import load_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
@@ -26,6 +31,7 @@ from mambatrack_ros.tracking import Tracker, TrackerConfig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking"
 WEIGHTS = Path(__file__).resolve().parents[1] / "mambatrack_ros" / "weights"
+PEER_DIRS = {"nano": DATA.parent / "models" / "nanotrack_v2", "nano3": DATA.parent / "models" / "nanotrack_v3"}
 STAGES = ("crop", "enhance", "network", "post")
 
 
@@ -52,9 +58,67 @@ def run(tracker: Tracker, frames: list[np.ndarray], box: tuple[float, ...], warm
     return [tracker.update(frame).timings_ms for frame in frames[1 + warmup:]]
 
 
+def peer_update_ms(kind: str, frames: list[np.ndarray], box: tuple[float, ...], warmup: int,
+                   threads: int) -> tuple[str, list[float]]:
+    """(tracker name, ms per ``update``) of an evaluation peer, after ``warmup`` untimed frames."""
+    spec = parse_tracker_spec(f"{kind}:{PEER_DIRS[kind]}")
+    check_available(spec)
+    tracker = build_tracker(spec, threads=threads)
+    tracker.initialize(frames[0], box, "")
+    for frame in frames[1:1 + warmup]:
+        tracker.update(frame)
+    times = []
+    for frame in frames[1 + warmup:]:
+        start = time.perf_counter()
+        tracker.update(frame)
+        times.append((time.perf_counter() - start) * 1e3)
+    return spec.name, times
+
+
+def summary(times_ms: list[float]) -> tuple[float, float, float]:
+    """Mean, median and 90th percentile."""
+    ordered = sorted(times_ms)
+    p90 = ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))]
+    return statistics.fmean(ordered), statistics.median(ordered), p90
+
+
+def print_presets(args: argparse.Namespace, sequence: Path) -> None:
+    print("| preset | weights | device | enhancer | frames | mean ms | median ms | p90 ms | fps | "
+          + " | ".join(f"{s} ms" for s in STAGES) + " |")
+    print("|" + "---|" * (9 + len(STAGES)))
+    for preset in args.presets:
+        count = args.frames if preset != "paper" else max(3, args.frames // 3)
+        frames, box = load_frames(sequence, 1 + args.warmup + count)
+        model, weights = load_model(preset, "cpu")
+        for mode in ("never", "always"):
+            tracker = Tracker(TrackerConfig(device=args.device, enhance_mode=mode), model=model)
+            timings = run(tracker, frames, box, args.warmup)
+            mean, median, p90 = summary([t["total"] for t in timings])
+            stages = " | ".join(f"{statistics.fmean(t[s] for t in timings):.1f}" for s in STAGES)
+            print(f"| {preset} | {weights} | {tracker.device} | {'on' if mode == 'always' else 'off'} | "
+                  f"{len(timings)} | {mean:.1f} | {median:.1f} | {p90:.1f} | "
+                  f"{1e3 / mean:.1f} | {stages} |", flush=True)
+
+
+def print_peers(args: argparse.Namespace, sequence: Path) -> None:
+    frames, box = load_frames(sequence, 1 + args.warmup + args.frames)
+    height, width = frames[0].shape[:2]
+    print("| peer | frame | frames | mean ms | median ms | p90 ms | fps |\n|---|---|---|---|---|---|---|")
+    for kind in args.peers:
+        try:
+            name, times = peer_update_ms(kind, frames, box, args.warmup, args.threads)
+        except (FileNotFoundError, RuntimeError) as exc:
+            print(f"| {kind} | skipped: {exc} | | | | | |")
+            continue
+        mean, median, p90 = summary(times)
+        print(f"| {name} | {width}x{height} | {len(times)} | {mean:.1f} | {median:.1f} | {p90:.1f} | "
+              f"{1e3 / mean:.1f} |", flush=True)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--presets", nargs="+", default=["tiny", "paper"])
+    parser.add_argument("--presets", nargs="*", default=["tiny", "paper"])
+    parser.add_argument("--peers", nargs="*", default=list(PEER_DIRS), choices=list(PEER_DIRS))
     parser.add_argument("--frames", type=int, default=30, help="timed frames per run (paper: a third)")
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--sequence", default="uav123_10fps_boat1")
@@ -66,26 +130,16 @@ def main() -> int:
         print(f"skipped: no frames at {sequence}")
         return 0
     torch.set_num_threads(args.threads)
+    cv2.setNumThreads(args.threads)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads, "
           f"load average {load} (on a shared machine the figures scale with it)\n")
-    print("| preset | weights | device | enhancer | frames | mean ms | median ms | p90 ms | fps | "
-          + " | ".join(f"{s} ms" for s in STAGES) + " |")
-    print("|" + "---|" * (9 + len(STAGES)))
-    for preset in args.presets:
-        count = args.frames if preset != "paper" else max(3, args.frames // 3)
-        frames, box = load_frames(sequence, 1 + args.warmup + count)
-        model, weights = load_model(preset, "cpu")
-        for mode in ("never", "always"):
-            tracker = Tracker(TrackerConfig(device=args.device, enhance_mode=mode), model=model)
-            timings = run(tracker, frames, box, args.warmup)
-            totals = sorted(t["total"] for t in timings)
-            p90 = totals[min(len(totals) - 1, int(0.9 * len(totals)))]
-            mean = statistics.fmean(totals)
-            stages = " | ".join(f"{statistics.fmean(t[s] for t in timings):.1f}" for s in STAGES)
-            print(f"| {preset} | {weights} | {tracker.device} | {'on' if mode == 'always' else 'off'} | "
-                  f"{len(totals)} | {mean:.1f} | {statistics.median(totals):.1f} | {p90:.1f} | "
-                  f"{1e3 / mean:.1f} | {stages} |", flush=True)
+    if args.presets:
+        print_presets(args, sequence)
+    if args.presets and args.peers:
+        print()
+    if args.peers:
+        print_peers(args, sequence)
     return 0
 
 
