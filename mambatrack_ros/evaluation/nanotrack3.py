@@ -83,6 +83,7 @@ def _sessions(backbone: Path, head: Path, threads: int | None):
     for value, names in ((model.graph.input[0], ("height", "width")), (model.graph.output[0], ("fh", "fw"))):
         dims = value.type.tensor_type.shape.dim
         dims[2].dim_param, dims[3].dim_param = names  # assigning dim_param clears the fixed dim_value
+    del model.graph.value_info[:]  # a simplified export stores 255-sized inner shapes; onnxruntime infers them
     options = ort.SessionOptions()
     if threads:
         options.intra_op_num_threads = threads
