@@ -1,19 +1,23 @@
 """The committed default weights really track: a guard for every update of `mambatrack_ros/weights/tiny.pt`.
 
-On the demo's flight (seed 7) and two held-out flights like it (never trained on), the shipped `tiny` with the
-default runtime settings must score well above a box that stands still at the first ground truth. Both
-figures are computed here from the same frames, so the test fails if new weights stop following the target.
+On the demo's flight (seed 7) and two held-out flights like it, and on a real evaluation-only clip plain
+and darkened (never trained on), the shipped `tiny` with the default runtime settings must score well above
+a box that stands still at the first ground truth. Both figures are computed here from the same frames, so
+the test fails if new weights stop following the target.
 """
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from mambatrack_ros.datasets.darken import SequenceDarkener
+from mambatrack_ros.datasets.sequences import load_sequence
 from mambatrack_ros.evaluation.metrics import aggregate, ope_scores
+from mambatrack_ros.evaluation.runner import sequence_seed
 from mambatrack_ros.model.checkpoint import load_checkpoint
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
 from mambatrack_ros.tracking.tracker import TrackerConfig
-from mambatrack_ros.training.sources import Clip
+from mambatrack_ros.training.sources import Clip, read_rgb
 from mambatrack_ros.training.validation import validate_tracker
 
 SEEDS = (7, 900100, 900101)  # the demo flight and two test flights of the model card
@@ -31,3 +35,21 @@ def test_shipped_tiny_follows_the_target_on_night_flights(flights):
     tracked = validate_tracker(load_checkpoint("tiny"), flights, config=TrackerConfig(device="cpu"))["auc"]
     still = aggregate([ope_scores(np.repeat(c.boxes[:1], len(c.boxes), axis=0), c.boxes) for c in flights]).auc
     assert tracked > still + MARGIN, (tracked, still)
+
+
+REAL_CLIP = ("tracking_eval", "uav123_10fps_building5", 60)  # evaluation-only: never trained or tuned on
+REAL_MARGIN = 0.3
+
+
+@pytest.mark.parametrize("darkened", [False, True], ids=["plain", "darkened"])
+def test_shipped_tiny_follows_a_real_held_out_clip(shared_data, darkened):
+    folder, name, frames = REAL_CLIP
+    seq = load_sequence(shared_data / folder / name)
+    images = [read_rgb(p) for p in seq.frames[:frames]]
+    if darkened:  # as mambatrack-eval --protocol darkened does it
+        darkener = SequenceDarkener(sequence_seed(0, name))
+        images = [darkener(image, i) for i, image in enumerate(images)]
+    clip = Clip(name, images, seq.gt[:frames], "", daylight=not darkened)
+    tracked = validate_tracker(load_checkpoint("tiny"), [clip], config=TrackerConfig(device="cpu"))["auc"]
+    still = ope_scores(np.repeat(clip.boxes[:1], len(clip.boxes), axis=0), clip.boxes).auc
+    assert tracked > still + REAL_MARGIN, (tracked, still)

@@ -3,10 +3,12 @@
 Two stems, one contract (``forward(img) -> (B, embed_dim, H/16, W/16)``, input normalisation inside):
 
 * ``patch``: Vim-S's 16x16 patch embedding (the paper's), ImageNet mean/std first; key ``proj``.
-* ``nanotrack_v3``: the MobileNetV3-small backbone and 1x1 neck of NanoTrack v3 (HonglinChu/SiamTrackers,
-  Apache-2.0), trained for tracking on GOT-10k, LaSOT, VID, YouTube-BB, COCO and DET. Its keys match the
-  upstream state dict (``features.N...``, ``neck.N...``), so ``load_nanotrack_stem`` copies the file as is.
-  Upstream feeds raw BGR 0-255 crops; the conversion happens here, in one place.
+* ``nanotrack_v3``: the MobileNetV3-small backbone of NanoTrack v3 (HonglinChu/SiamTrackers, Apache-2.0),
+  trained for tracking on GOT-10k, LaSOT, VID, YouTube-BB, COCO and DET, then a 1x1 conv + BN to the tokens.
+  The keys match the upstream state dict (``features.N...``, and ``neck.N...`` = its ``neck.downsample``), so
+  ``load_nanotrack_stem`` copies the file as is. Upstream skips that neck layer when its input and output
+  widths are equal (96 and 96), so the file holds it untrained (BN at 0 / 1): here it is the stem's own
+  learned projection. Upstream feeds raw BGR 0-255 crops; the conversion happens here, in one place.
 
 ``PixelwiseMatch`` is the matching aid for small training sets: the cosine similarity of every search
 position to every template position (NanoTrack's pixel-wise correlation), projected onto the search tokens.
@@ -94,7 +96,7 @@ class InvertedResidual(nn.Module):
 
 
 class NanoTrackStem(nn.Module):
-    """NanoTrack v3 backbone + neck: a 128 template -> 8x8, a 256 search -> 16x16, 96 channels.
+    """NanoTrack v3 backbone + a 1x1 projection: a 128 template -> 8x8, a 256 search -> 16x16, 96 channels.
 
     Its BatchNorms always use their running statistics: tracking batches are small and half of them are
     darkened, and the statistics were learned on millions of real crops.

@@ -12,7 +12,7 @@ from torch import nn
 from mambatrack_ros.model.losses import generate_heatmap, tracking_loss
 from mambatrack_ros.model.mambatrack import MambaTrack
 from mambatrack_ros.tracking.tracker import TrackerConfig
-from mambatrack_ros.training.distill import StemDistillation
+from mambatrack_ros.training.distill import StemDistillation, distilled_module
 
 
 def xywh_to_cxcywh(box: torch.Tensor) -> torch.Tensor:
@@ -47,7 +47,7 @@ class TrackerObjective(nn.Module):
         self.distill, self.distill_weight = distill, distill_weight
         self._stem_out: list[torch.Tensor] = []
         if distill is not None:  # the student's stem maps, template then search, of the forward just run
-            model.backbone.stem.register_forward_hook(self._keep_stem_output)
+            distilled_module(model.backbone.stem).register_forward_hook(self._keep_stem_output)
 
     def _keep_stem_output(self, module: nn.Module, args: tuple, out: torch.Tensor) -> None:
         if module.training:  # not during validation, which runs thousands of frames between steps
