@@ -1,5 +1,5 @@
 # mambatrack_ros: `make test` and `make demo` set everything up on first use (a .venv with the ROS 2 wheels,
-# vision_msgs built into it, the package in editable mode, the compiled scan kernel), then do their job.
+# vision_msgs built into it, the package in editable mode, its scan kernel compiled by setup.py), then do their job.
 # Later runs find the stamps under .venv/.stamps and go straight to the job.
 
 SHELL := /bin/bash
@@ -26,14 +26,14 @@ export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 # Only what changes the built types; editing the build tooling does not reinstall over a venv in use.
 VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \
                    interfaces/vision_msgs/package.xml
-FAST_SCAN_SRC   := $(wildcard mambatrack_ros/model/selective_scan.py mambatrack_ros/model/csrc/*.cpp)
+KERNEL_SRC      := $(wildcard mambatrack_ros/model/csrc/*.cpp)
 
-.PHONY: help test demo venv vision_msgs fast_scan shm-clean clean distclean
+.PHONY: help test demo venv vision_msgs shm-clean clean distclean
 
 help:
 	@echo "make test         set up .venv if needed, then run the test suite (PYTEST_ARGS=... to narrow it)"
 	@echo "make demo         set up .venv if needed, then run the embedded demo (DEMO_ARGS=... passes options)"
-	@echo "make venv         only the set-up: .venv, vision_msgs, package, scan kernel"
+	@echo "make venv         only the set-up: .venv, vision_msgs, package (compiles the scan kernel)"
 	@echo "make vision_msgs  build vision_msgs into .venv unless it already imports"
 	@echo "make shm-clean    remove Fast DDS shared-memory files left by crashed processes"
 	@echo "make clean        remove build/ and the set-up stamps (keeps .venv)"
@@ -45,19 +45,21 @@ test: venv
 demo: venv
 	$(VENV)/bin/mambatrack-demo $(DEMO_ARGS)
 
-venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs $(STAMPS)/fast_scan
+venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs
 
 vision_msgs: $(STAMPS)/vision_msgs
-
-fast_scan: $(STAMPS)/fast_scan
 
 $(STAMPS)/deps: requirements.txt
 	@test -x $(VPY) || { echo "creating $(VENV) with $(PYTHON)"; $(PYTHON) -m venv $(VENV); }
 	$(VPY) -m pip install -q -r requirements.txt
 	@mkdir -p $(@D) && touch $@
 
-$(STAMPS)/package: setup.py setup.cfg package.xml $(STAMPS)/deps
-	$(VPY) -m pip install -q --no-deps -e .
+# setup.py compiles the scan kernel against the venv's torch, hence no build isolation (whose env has no
+# torch); then the kernel must load, so a broken build fails here and not as a slow tracker later.
+$(STAMPS)/package: setup.py setup.cfg package.xml $(KERNEL_SRC) $(STAMPS)/deps
+	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
+	$(VPY) -c "import sys; from mambatrack_ros.model import selective_scan as s; \
+	  s.fast_scan_available() or sys.exit(f'scan kernel: {s.fast_scan_error()}')"
 	@touch $@
 
 # --rebuild only when the stamp exists, i.e. the interface sources changed since the last build.
@@ -65,16 +67,11 @@ $(STAMPS)/vision_msgs: $(VISION_MSGS_SRC) $(STAMPS)/deps
 	PYTHON=$(VPY) tools/build_vision_msgs.sh $(if $(wildcard $@),--rebuild)
 	@touch $@
 
-# Pre-builds the JIT selective-scan kernel once per change of its sources (cached per machine).
-$(STAMPS)/fast_scan: $(FAST_SCAN_SRC) $(STAMPS)/package
-	$(VPY) -c "from mambatrack_ros.model.selective_scan import build_fast_scan; build_fast_scan()"
-	@touch $@
-
 shm-clean:
 	$(VENV)/bin/fastdds shm clean
 
 clean:
-	rm -rf build $(STAMPS)
+	rm -rf build $(STAMPS) mambatrack_ros/model/_scan_*.so
 
 distclean: clean
 	rm -rf $(VENV)

@@ -10,6 +10,9 @@
   <maintainer email="mambatrack-ros@example.invalid">mambatrack_ros developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- setup.py compiles the scan kernel against torch at build time -->
+  <build_depend>python3-torch</build_depend>
+
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>

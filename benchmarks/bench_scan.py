@@ -20,7 +20,7 @@ from typing import Callable
 
 import torch
 
-from mambatrack_ros.model.selective_scan import _FastScan, build_fast_scan, selective_scan_ref
+from mambatrack_ros.model.selective_scan import _FastScan, fast_scan_available, fast_scan_error, selective_scan_ref
 
 
 @dataclass(frozen=True)
@@ -115,8 +115,9 @@ def main() -> None:
     parser.add_argument("--fast-per-round", type=int, default=5, help="fast runs per reference run")
     opts = parser.parse_args()
     t0 = time.perf_counter()
-    build_fast_scan()
-    print(f"fast kernel ready in {time.perf_counter() - t0:.2f} s (build or cache load); "
+    if not fast_scan_available():
+        raise SystemExit(f"no compiled kernel to compare: {fast_scan_error()}")
+    print(f"fast kernel loaded in {time.perf_counter() - t0:.3f} s; "
           f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}")
     for threads in opts.threads:
         torch.set_num_threads(threads)

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import logging
-import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -12,10 +14,8 @@ from mambatrack_ros.model import selective_scan as ss
 
 @pytest.fixture(scope="module")
 def fast_kernel() -> None:
-    """Builds (first run on a machine: tens of seconds) or loads the compiled CPU kernel."""
-    if shutil.which("c++") is None:
-        pytest.skip("no C++ compiler: the fast CPU scan cannot be built here")
-    ss.build_fast_scan()
+    """The CPU kernel compiled at install (setup.py); its absence is a failed install, not a reason to skip."""
+    assert ss.fast_scan_available(), ss.fast_scan_error()
 
 
 def make_inputs(batch, dim, length, n_state, bc="shared", groups=1, softplus=True, seed=0,
@@ -168,26 +168,44 @@ def test_dispatch_default_uses_fast_kernel_and_env_forces_reference(fast_kernel,
         ss.selective_scan_fn(*args)
 
 
-def test_unbuildable_kernel_falls_back_with_one_warning(monkeypatch, caplog, tmp_path):
-    """No compiler: build_fast_scan says so, selective_scan_fn warns once and uses the reference."""
+def test_missing_kernel_falls_back_with_one_warning_saying_how_to_build_it(monkeypatch, caplog):
+    """Kernel not installed: one warning naming what is missing and how to build it, then the reference."""
     monkeypatch.setattr(ss, "_ops", None)
     monkeypatch.setattr(ss, "_load_error", None)
     monkeypatch.setattr(ss, "_warned", False)
-    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    monkeypatch.setattr(ss, "_kernel_modules", lambda: ["mambatrack_ros.model._scan_absent"])
     monkeypatch.delenv(ss.SCAN_ENV, raising=False)
-    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
-        ss.build_fast_scan()
     assert not ss.fast_scan_available()
     args = make_inputs(1, 4, 12, 16)
     with caplog.at_level(logging.WARNING, logger=ss.__name__):
         out1 = ss.selective_scan_fn(*args)
         ss.selective_scan_fn(*args)
-    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
-    assert len(warnings) == 1 and "no C++ compiler" in warnings[0].getMessage()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1
+    assert "_scan_absent is not installed" in warnings[0] and "pip install --no-build-isolation" in warnings[0]
+    assert "ninja" not in warnings[0]
     assert torch.equal(out1, ss.selective_scan_ref(*args))
     monkeypatch.setenv(ss.SCAN_ENV, "fast")
-    with pytest.raises(RuntimeError, match="cannot build"):
+    with pytest.raises(RuntimeError, match="_scan_absent is not installed"):
         ss.selective_scan_fn(*args)
+
+
+def test_portable_kernel_matches_reference_in_its_own_process():
+    """The variant for CPUs without AVX2 (one TORCH_LIBRARY per process, so not beside the loaded one)."""
+    code = f"""
+import torch
+from mambatrack_ros.model import selective_scan as ss
+ss._kernel_modules = lambda: ["{ss.__package__}.{ss.KERNEL_GENERIC}"]
+assert ss.fast_scan_available(), ss.fast_scan_error()
+from test_selective_scan import make_inputs
+args = make_inputs(2, 12, 150, 16, "grouped", 4)
+err = (ss._FastScan.apply(*args) - ss.selective_scan_ref(*args)).abs().max().item()
+assert err <= 1e-4, err
+print("ok", err)
+"""
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).parent)
+    assert done.returncode == 0 and "ok" in done.stdout, done.stderr[-3000:]
 
 
 @pytest.mark.parametrize("field, bad", [

@@ -6,19 +6,19 @@ the model calls; it picks, per call:
 
 - CUDA tensors: mamba_ssm's fused kernel when mamba_ssm is installed, else `selective_scan_logdepth`
   (pure torch, log2(L) parallel steps: few kernel launches, no overflow);
-- CPU tensors: the compiled kernel of `csrc/selective_scan.cpp` (JIT-built once per machine with
-  `torch.utils.cpp_extension`, cached under TORCH_EXTENSIONS_DIR), else the reference with one warning.
+- CPU tensors: the compiled kernel of `csrc/selective_scan.cpp`, built by setup.py when the package is
+  installed (an AVX2+FMA and a portable variant) and only loaded here: nothing is compiled, and no build
+  lock is waited on, at run time. Missing or unloadable, the reference runs, after one warning.
 
 `MAMBATRACK_SCAN=ref` forces the reference everywhere; `MAMBATRACK_SCAN=fast` forbids the silent fallback
 (an error says why the fast path is missing). All paths compute in fp32 and return u's dtype.
 """
 from __future__ import annotations
 
+import importlib.util
 import logging
 import os
-import shutil
 import threading
-from pathlib import Path
 from typing import Any, Optional
 
 import torch
@@ -29,7 +29,9 @@ log = logging.getLogger(__name__)
 
 SCAN_ENV = "MAMBATRACK_SCAN"
 _MODES = ("auto", "fast", "ref")
-_SOURCE = Path(__file__).with_name("csrc") / "selective_scan.cpp"
+KERNEL_AVX2, KERNEL_GENERIC = "_scan_avx2", "_scan_generic"  # extension modules setup.py builds
+_REBUILD = ("it is compiled when the package is installed: re-run `make venv`, "
+            "`pip install --no-build-isolation -e .` or `colcon build` with a C++17 compiler and this torch")
 _lock = threading.Lock()
 _ops: Any = None  # torch.ops.mambatrack_scan once loaded
 _load_error: Optional[str] = None
@@ -159,54 +161,45 @@ def _check_inputs(
         raise ValueError(f"selective_scan: z shape {tuple(z.shape)} != u shape {tuple(u.shape)}")
 
 
-def _extension_name_and_flags() -> tuple[str, list[str]]:
-    """AVX2+FMA build where the CPU has it (torch's own capability probe), else a portable build; the
-    name differs so a shared TORCH_EXTENSIONS_DIR never hands one CPU the other's binary."""
-    flags = ["-O3", "-fno-math-errno", "-fopenmp"]  # at::parallel_for is OpenMP pragmas in torch's headers
-    if torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
-        return "mambatrack_selective_scan_avx2", flags + ["-mavx2", "-mfma"]
-    return "mambatrack_selective_scan_generic", flags
+def _kernel_modules() -> list[str]:
+    """The built kernels this CPU can run, best first: AVX2+FMA where torch's capability probe finds it."""
+    avx2 = torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")
+    return [f"{__package__}.{name}" for name in ((KERNEL_AVX2,) if avx2 else ()) + (KERNEL_GENERIC,)]
 
 
-def build_fast_scan() -> None:
-    """Compile (first time, tens of seconds) and load the CPU kernel; raise RuntimeError saying why not."""
+def _load_fast_scan() -> None:
+    """Load the kernel compiled at install (setup.py); never compiles, so it costs milliseconds or fails."""
     global _ops, _load_error
     with _lock:
-        if _ops is not None:
+        if _ops is not None or _load_error is not None:
             return
-        compiler = os.environ.get("CXX", "c++")
-        if shutil.which(compiler) is None:
-            _load_error = (f"no C++ compiler '{compiler}' on PATH (set CXX, or install one: "
-                           "sudo apt install g++)")
-            raise RuntimeError(f"cannot build the fast selective scan: {_load_error}")
-        from torch.utils import cpp_extension
-
-        name, flags = _extension_name_and_flags()
-        try:
-            cpp_extension.load(name=name, sources=[str(_SOURCE)], extra_cflags=flags, extra_ldflags=["-fopenmp"],
-                               is_python_module=False)
-        except Exception as exc:  # compiler errors, missing ninja, unwritable cache dir, ...
-            _load_error = f"{type(exc).__name__}: {exc}".strip()
-            raise RuntimeError(
-                f"cannot build the fast selective scan from {_SOURCE}: {_load_error}. Needs a C++17 compiler and "
-                "ninja (pip install ninja); the build cache is TORCH_EXTENSIONS_DIR "
-                "(default ~/.cache/torch_extensions)"
-            ) from exc
-        _ops = torch.ops.mambatrack_scan
-        _load_error = None
+        names = _kernel_modules()
+        problems = []
+        for name in names:
+            spec = importlib.util.find_spec(name)
+            if spec is None or spec.origin is None:
+                problems.append(f"{name} is not installed")
+                continue
+            try:
+                torch.ops.load_library(spec.origin)  # registers torch.ops.mambatrack_scan
+            except OSError as exc:  # built against another torch
+                problems.append(f"{spec.origin} does not load ({exc})")
+                continue
+            _ops = torch.ops.mambatrack_scan
+            return
+        _load_error = f"the compiled kernel: {'; '.join(problems)}; {_REBUILD}"
 
 
 def fast_scan_available() -> bool:
-    """Whether the compiled CPU kernel can be used (builds it on first call, then cached)."""
-    if _ops is not None:
-        return True
-    if _load_error is not None:
-        return False
-    try:
-        build_fast_scan()
-    except RuntimeError:
-        return False
-    return True
+    """Whether the compiled CPU kernel is installed and loads (checked once per process)."""
+    _load_fast_scan()
+    return _ops is not None
+
+
+def fast_scan_error() -> Optional[str]:
+    """Why the compiled CPU kernel is not used, or None when it is."""
+    _load_fast_scan()
+    return _load_error
 
 
 class _FastScan(torch.autograd.Function):
@@ -255,11 +248,8 @@ def _warn_fallback() -> None:
     global _warned
     if not _warned:
         _warned = True
-        log.warning(
-            "fast selective scan unavailable, using the sequential reference (tens of times slower): %s. Fix it and "
-            "pre-build with `python -c 'from mambatrack_ros.model.selective_scan import build_fast_scan; "
-            "build_fast_scan()'`, or set %s=ref to silence this", _load_error, SCAN_ENV,
-        )
+        log.warning("fast selective scan unavailable, using the sequential reference (tens of times slower): "
+                    "%s. Set %s=ref to silence this", _load_error, SCAN_ENV)
 
 
 def selective_scan_fn(
@@ -284,9 +274,9 @@ def selective_scan_fn(
         if mamba is not None:
             return mamba(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
         return selective_scan_logdepth(*args)
-    if mode == "fast":
-        build_fast_scan()
-    elif not fast_scan_available():
+    if not fast_scan_available():
+        if mode == "fast":
+            raise RuntimeError(f"{SCAN_ENV}=fast: the fast selective scan is unavailable: {_load_error}")
         _warn_fallback()
         return selective_scan_ref(*args)
     return _FastScan.apply(*args)
