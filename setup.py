@@ -53,16 +53,18 @@ setup(
     maintainer_email="mambatrack-ros@example.invalid",
     description="MambaTrack night UAV single-object tracker as a ROS 2 Jazzy node",
     license="Apache-2.0",
+    # Tracking commands set the OpenMP environment before they import torch (mambatrack_ros.entry; the node's
+    # main does it itself); training keeps the environment it is given.
     entry_points={
         "console_scripts": [
             "mambatrack_node = mambatrack_ros.node.__main__:main",
-            "mambatrack-info = mambatrack_ros.model.info:main",
-            "mambatrack-replay = mambatrack_ros.bag.replay:main",
+            "mambatrack-info = mambatrack_ros.entry:info",
+            "mambatrack-replay = mambatrack_ros.entry:replay",
             "mambatrack-play = mambatrack_ros.bag.play:main",
             "mambatrack-record = mambatrack_ros.bag.record:main",
             "mambatrack-convert = mambatrack_ros.bag.convert:main",
-            "mambatrack-demo = mambatrack_ros.bag.demo:main",
-            "mambatrack-eval = mambatrack_ros.evaluation.cli:main",
+            "mambatrack-demo = mambatrack_ros.entry:demo",
+            "mambatrack-eval = mambatrack_ros.entry:evaluate",
             "mambatrack-train = mambatrack_ros.training.cli:main",
         ],
     },

@@ -5,7 +5,7 @@
 Uses the committed weights of a preset when present, else random weights of the same architecture (the
 latency does not depend on the weight values; the table says which). Frames come from
 ``../shared/data/tracking/<sequence>`` (the script exits with a message when it is absent); the tracker is
-started on the sequence's first ground-truth box. Torch runs on 2 threads, like the target machine.
+started on the sequence's first ground-truth box. Threads as the commands set them (`--threads`, 0 = default).
 """
 from __future__ import annotations
 
@@ -15,9 +15,12 @@ import statistics
 import sys
 from pathlib import Path
 
-import cv2
-import numpy as np
-import torch
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
+
+prepare_environment()  # before torch is imported, as the commands do
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from mambatrack_ros.model.checkpoint import load_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
@@ -59,15 +62,15 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--sequence", default="uav123_10fps_boat1")
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=2)
+    add_threads_argument(parser)
     args = parser.parse_args()
     sequence = DATA / args.sequence
     if not sequence.is_dir():
         print(f"skipped: no frames at {sequence}")
         return 0
-    torch.set_num_threads(args.threads)
+    threads = apply_threads(args.threads)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads, "
+    print(f"sequence {args.sequence}, torch {torch.__version__}, {threads} threads, "
           f"load average {load} (on a shared machine the figures scale with it)\n")
     print("| preset | weights | device | enhancer | frames | mean ms | median ms | p90 ms | fps | "
           + " | ".join(f"{s} ms" for s in STAGES) + " |")

@@ -25,3 +25,5 @@ mambatrack:
     publish_enhanced_image: true
     enabled: true
     diagnostics_period: 1.0     # seconds
+    # CPU threads of the worker (torch intra-op, OpenCV); 0 = half the CPUs, at least 1. Only read at start.
+    threads: 0

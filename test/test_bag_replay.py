@@ -69,7 +69,7 @@ def test_sqlite3_compressed_without_prompt_topic(config, tmp_path):
 def test_cli_prompt_and_roi_override_and_summary_json(config, flight_bag, tmp_path, capsys):
     rc = replay_main([str(flight_bag), "-o", str(tmp_path / "o"), "--prompt", "", "--roi", "60,40,20,20",
                       "--max-frames", "2", "--checkpoint", config.checkpoint, "--device", "cpu",
-                      "--enhance-mode", "never", "-q", "--summary-json", str(tmp_path / "s.json")])
+                      "--enhance-mode", "never", "--threads", "1", "-q", "--summary-json", str(tmp_path / "s.json")])
     assert rc == 0
     out = capsys.readouterr().out
     assert "replayed 2 frames" in out and "AUC" in out
@@ -79,7 +79,7 @@ def test_cli_prompt_and_roi_override_and_summary_json(config, flight_bag, tmp_pa
     assert first.box == (60.0, 40.0, 20.0, 20.0), "the first frame reports the given ROI"
 
 
-def test_bag_errors_before_any_model_is_loaded(tmp_path):
+def test_bag_errors_before_any_model_is_loaded(tmp_path, capsys):
     bad = TrackerConfig(checkpoint=str(tmp_path / "no_such.pt"))  # never loaded: the bag is refused first
     with BagWriter(tmp_path / "p") as w:
         w.write(T.PROMPT, 1, make_string("x"))
@@ -89,6 +89,8 @@ def test_bag_errors_before_any_model_is_loaded(tmp_path):
     with pytest.raises(BagError, match="no initial box.*--roi"):
         replay(tmp_path / "noroi", None, bad, progress=False)
     assert replay_main([str(tmp_path / "missing")]) == 1
+    assert replay_main([str(tmp_path / "noroi"), "--threads", "-1"]) == 1
+    assert "threads must be an integer >= 0" in capsys.readouterr().err
 
 
 def test_real_sequence_converts_replays_and_scores(config, shared_data, tmp_path):

@@ -20,6 +20,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from vision_msgs.msg import Detection2DArray
 
+from mambatrack_ros.runtime_threads import default_threads
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
 from msg_adapters.diagnostics import read_diagnostics
@@ -128,6 +129,10 @@ def harness(tmp_path_factory):
 
 def test_prompt_published_before_the_node_started_is_received(harness):
     harness.proc.wait_for_log(rf"prompt set: '{PROMPT}'", timeout=60)
+
+
+def test_threads_default_is_half_the_cpus(harness):
+    harness.proc.wait_for_log(rf"mambatrack ready: .* {default_threads()} thread\(s\)", timeout=5)
 
 
 def test_best_effort_camera_gets_detections_with_the_image_header(harness):
@@ -273,6 +278,8 @@ def test_parameters_are_validated_and_applied_at_run_time(harness):
     assert not ok and "/nonexistent/model.pt" in reason
     ok, reason = harness.set_parameter("lost_frames", 0)
     assert not ok and "lost_frames" in reason
+    ok, reason = harness.set_parameter("threads", 1)
+    assert not ok and "threads is only read at start" in reason
     mark = harness.proc.mark()
     ok, reason = harness.set_parameter("enhance_mode", "never")
     assert ok, reason
@@ -355,11 +362,12 @@ def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
 
 
 def test_bad_start_parameters_exit_with_the_reason(tmp_path):
-    proc = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", "score_threshold:=5.0",
-                        "-r", "__node:=mambatrack_bad"], tmp_path / "bad.log")
-    proc.proc.wait(120)
-    assert proc.stop() == 1
-    assert "cannot start" in proc.log_text() and "score_threshold" in proc.log_text()
+    for bad, name in (("score_threshold:=5.0", "score_threshold"), ("threads:=-2", "threads")):
+        proc = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", bad, "-r", "__node:=mambatrack_bad"],
+                           tmp_path / f"bad_{name}.log")
+        proc.proc.wait(120)
+        assert proc.stop() == 1
+        assert "cannot start" in proc.log_text() and f"parameter {name}" in proc.log_text()
 
 
 def test_sigint_shuts_down_cleanly(harness):

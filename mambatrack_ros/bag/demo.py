@@ -37,6 +37,7 @@ from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.bag.replay import score
 from mambatrack_ros.model.checkpoint import resolve_checkpoint
+from mambatrack_ros.runtime_threads import add_threads_argument
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
 from mambatrack_ros.tracking.tracker import TrackerConfig
 
@@ -266,6 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=TrackerConfig.checkpoint)
     p.add_argument("--device", default=TrackerConfig.device)
     p.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
+    add_threads_argument(p)  # the node's threads parameter
     p.add_argument("--video", action="store_true", help="also write annotated.mp4")
     p.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for the node to start")
     p.add_argument("--drain-timeout", type=float, default=30.0,
@@ -290,7 +292,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             shutil.rmtree(out_bag)
         node = NodeChild(out / "node.log", {"checkpoint": checkpoint, "device": args.device,
                                             "enhance_mode": args.enhance_mode, "image_reliability": "reliable",
-                                            "use_sim_time": "true"})
+                                            "use_sim_time": "true", "threads": str(args.threads)})
         try:
             published, play_s = run_live(bag, out_bag, args.rate, node, args.ready_timeout, args.drain_timeout)
         finally:

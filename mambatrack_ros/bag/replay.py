@@ -25,6 +25,7 @@ from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
 from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.evaluation.metrics import OPEScores, ope_scores
 from mambatrack_ros.node.pipeline import InputError, TrackingPipeline
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
 from msg_adapters import ImageFormatError, MessageFieldError, message_stamp_ns, roi_to_box, string_text
 from msg_adapters.detections import detection_to_track, detections_to_tracks
@@ -287,6 +288,7 @@ def add_tracker_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
     g.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold)
     g.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames)
+    add_threads_argument(g)
 
 
 def tracker_config_from(args: argparse.Namespace) -> TrackerConfig:
@@ -321,6 +323,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     output = None if args.no_output else (args.output or default_output(args.bag))
     try:
+        apply_threads(args.threads)
         summary = replay(args.bag, output, tracker_config_from(args), image_topic=args.image_topic,
                          prompt_topic=args.prompt_topic, prompt=args.prompt, roi_topic=args.roi_topic,
                          roi=args.roi, groundtruth_topic=args.groundtruth_topic, want_enhanced=args.enhanced,

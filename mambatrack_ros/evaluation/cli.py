@@ -20,6 +20,7 @@ from mambatrack_ros.datasets.sequences import Sequence, load_dataset
 from mambatrack_ros.evaluation.report import evaluate_folder, markdown_report, write_report
 from mambatrack_ros.evaluation.runner import RunOptions, run_tracker
 from mambatrack_ros.evaluation.trackers import TrackerSpec, check_available, parse_tracker_spec
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
 
 log = logging.getLogger("mambatrack_ros.evaluation")
 
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sequences", default="", help="comma-separated subset of sequence names")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each sequence")
     p.add_argument("--jobs", type=int, default=1, help="sequences tracked in parallel processes")
+    add_threads_argument(p)  # with --jobs N > 1, 0 shares the CPUs between the N processes
     p.add_argument("--invalid-gt", choices=("exclude", "pysot"), default="exclude",
                    help="frames without a valid ground-truth box: dropped (got10k) or counted as pysot does")
     p.add_argument("--out", type=Path, default=Path("eval_out"))
@@ -66,7 +68,8 @@ def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: s
     results = args.out / "results" / tag
     evaluations = []
     for spec in specs:
-        run_tracker(spec, sequences, results, options, jobs=args.jobs, progress=not args.no_progress)
+        run_tracker(spec, sequences, results, options, jobs=args.jobs, progress=not args.no_progress,
+                    threads=args.threads)
         folder = Path(spec.target) if spec.kind == "results" else results / spec.name
         evaluations.append(evaluate_folder(spec.name, folder, sequences, options.max_frames, args.invalid_gt))
     title = dataset + (f" (darkened, seed {options.darken_seed})" if options.darken_seed is not None else "")
@@ -83,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
         if args.max_frames is not None and args.max_frames < 2:
             raise ValueError(f"--max-frames must be >= 2, got {args.max_frames}")
+        apply_threads(args.threads)
         for spec in args.tracker:
             check_available(spec)
         names = [s.name for s in args.tracker]

@@ -206,8 +206,11 @@ class Progress:
 
 
 def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path, options: RunOptions = RunOptions(),
-                jobs: int = 1, progress: bool = True) -> list[str]:
-    """Track every sequence that has no complete result yet; returns the names that were run."""
+                jobs: int = 1, progress: bool = True, threads: int = 0) -> list[str]:
+    """Track every sequence that has no complete result yet; returns the names that were run.
+
+    ``threads`` is per worker process when ``jobs`` > 1 (0: the CPUs shared between them); with one job the
+    caller's thread settings apply (`runtime_threads.apply_threads`)."""
     if not spec.runs:
         return []
     claim_results(results_dir, spec)
@@ -230,17 +233,17 @@ def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path,
             write_result(results_dir, spec.name, seq.name, boxes, times)
             bar.sequence(seq.name)
     else:
-        _run_pool(spec, todo, results_dir, options, jobs, bar)
+        _run_pool(spec, todo, results_dir, options, jobs, bar, threads)
     bar.close()
     return [s.name for s in todo]
 
 
 def _run_pool(spec: TrackerSpec, todo: list[Sequence], results_dir: Path, options: RunOptions, jobs: int,
-              bar: Progress) -> None:
+              bar: Progress, threads: int) -> None:
     ctx = get_context("spawn")  # no fork after torch / OpenCV threads have started
     manager = ctx.Manager()
     ticks = manager.Queue()
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = threads or max(1, len(os.sched_getaffinity(0)) // jobs)
     try:
         with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
                                  initargs=(ticks, threads)) as pool:

@@ -7,8 +7,11 @@ import traceback
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+from mambatrack_ros.runtime_threads import prepare_environment
+
 
 def main(args: list[str] | None = None) -> int:
+    prepare_environment()  # before torch is imported
     rclpy.init(args=args)
     from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast on bad args
 

@@ -35,6 +35,7 @@ from mambatrack_ros.node.qos import (
     image_qos,
 )
 from mambatrack_ros.node.stats import NodeStats
+from mambatrack_ros.runtime_threads import apply_threads
 from mambatrack_ros.tracking.tracker import TrackState
 from msg_adapters import ImageFormatError, MessageFieldError, answer, requested_flag, roi_to_box, string_text
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
@@ -91,6 +92,7 @@ class MambaTrackNode(Node):
         self._last_state = TrackState.IDLE
         self._last_score: float | None = None
         self._last_enhanced = False
+        self._threads = apply_threads(self._settings.threads)
         self._pipeline = TrackingPipeline(self._settings.tracker, None, self._settings.initial_prompt,
                                           self._settings.max_prompt_length)
         if self._settings.initial_roi is not None:  # through the mailbox, so it starts on the first frame received
@@ -115,7 +117,7 @@ class MambaTrackNode(Node):
         s = self._settings
         self.get_logger().info(
             f"mambatrack ready: checkpoint {s.tracker.checkpoint!r} on {self._pipeline.device}, "
-            f"enhance {s.tracker.enhance_mode}, image QoS {s.image_reliability} depth 1"
+            f"{self._threads} thread(s), enhance {s.tracker.enhance_mode}, image QoS {s.image_reliability} depth 1"
             f"{' (+ image/compressed)' if s.subscribe_compressed else ''}, "
             f"{'waiting for init_roi' if s.initial_roi is None else f'initial ROI {s.initial_roi}'}")
 
@@ -190,6 +192,9 @@ class MambaTrackNode(Node):
         except ValueError as err:
             return SetParametersResult(successful=False, reason=str(err))
         old = self._settings
+        if new.threads != old.threads:  # torch fixes the worker thread's pool at its first op
+            return SetParametersResult(successful=False, reason="parameter threads is only read at start: "
+                                       "restart the node to change it")
         if new.tracker != old.tracker:
             try:
                 self._pipeline.reconfigure(new.tracker)

@@ -35,6 +35,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "publish_enhanced_image": (True, "Publish enhanced_image (only computed while someone subscribes)."),
     "enabled": (True, "Process images; the enable service sets this too."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics messages (> 0)."),
+    "threads": (0, "torch and OpenCV threads of the worker, >= 0; 0 = half the CPUs (at least 1). Set at start only."),
 }
 TRACKER_FIELDS = ("checkpoint", "preset", "device", "enhance_mode", "enhance_threshold", "score_threshold",
                   "lost_frames", "size_rate")
@@ -52,6 +53,7 @@ class NodeSettings:
     publish_enhanced_image: bool
     enabled: bool
     diagnostics_period: float
+    threads: int
 
 
 def _string(values: dict[str, Any], name: str) -> str:
@@ -123,4 +125,4 @@ def settings_from_values(values: dict[str, Any]) -> NodeSettings:
         initial_roi=_roi(values), initial_prompt=prompt, max_prompt_length=max_prompt,
         publish_debug_image=_bool(values, "publish_debug_image"),
         publish_enhanced_image=_bool(values, "publish_enhanced_image"), enabled=_bool(values, "enabled"),
-        diagnostics_period=period)
+        diagnostics_period=period, threads=_integer(values, "threads", 0))

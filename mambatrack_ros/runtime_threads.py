@@ -1,0 +1,59 @@
+"""How many threads the tracker's processes use for torch, OpenMP and OpenCV, set on purpose.
+
+Why: torch's default is one intra-op thread per core whose idle threads spin-wait. Each op ends on a barrier
+that waits for every thread, so when another process keeps one of two cores busy a frame took seconds
+(benchmarks/bench_threads.py: 2.4 s against ~0.05-0.1 s with OMP_WAIT_POLICY=PASSIVE, so that idle OpenMP
+threads sleep). PASSIVE only works when set before torch is imported: the commands call `prepare_environment`
+first thing (`mambatrack_ros.entry`, the node's main). Half the CPUs this process may run on (at least one)
+leaves room for the ROS executor, image decoding and the robot's other work; the inter-op pool is not used
+by inference and stays at one thread.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
+
+
+def default_threads() -> int:
+    """Half the CPUs this process may run on (its affinity, not the machine's count), at least 1."""
+    return max(1, len(os.sched_getaffinity(0)) // 2)
+
+
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``--threads`` option every tracking command has (the node's ``threads`` parameter)."""
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch intra-op and OpenCV threads; 0 (default) = half the CPUs, at least 1")
+
+
+def prepare_environment() -> None:
+    """Before torch is imported: no OpenMP spin-wait, unless the user chose a policy."""
+    os.environ.setdefault(WAIT_POLICY_ENV, "PASSIVE")
+
+
+def apply_threads(threads: int = 0) -> int:
+    """Set torch intra-op (and MKL / OpenMP), torch inter-op and OpenCV threads; 0 = `default_threads()`.
+
+    Returns the intra-op count in use. Call it before the first torch op, from any thread: torch applies the
+    count to threads that start their first parallel op later (the node's worker thread).
+    """
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 0:
+        raise ValueError(f"threads must be an integer >= 0 (0 = default), got {threads!r}")
+    import cv2
+    import torch
+
+    count = threads or default_threads()
+    torch.set_num_threads(count)
+    if torch.get_num_interop_threads() != 1:
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:  # the inter-op pool already started (a second call in one process): harmless
+            pass
+    cv2.setNumThreads(count)
+    log.info("threads: torch intra-op %d, inter-op %d, OpenCV %d, %s=%s", count, torch.get_num_interop_threads(),
+             cv2.getNumThreads(), WAIT_POLICY_ENV, os.environ.get(WAIT_POLICY_ENV, "(library default)"))
+    return count
