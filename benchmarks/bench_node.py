@@ -29,7 +29,9 @@ sys.path.insert(0, str(REPO / "test"))  # the DDS helpers the tests use
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
+from mambatrack_ros.runtime_threads import apply_threads, prepare_environment  # noqa: E402
 
+prepare_environment()  # as the node does: this process's idle OpenMP threads must not spin beside it
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
@@ -179,6 +181,7 @@ def main() -> int:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--size", default="", help="resize frames to WxH (e.g. 640x480) to see transport cost")
     args = parser.parse_args()
+    threads = apply_threads(0)  # the node's default too
     frames, box, source = load_frames(args.frames + 1)
     if args.size:
         width, height = (int(v) for v in args.size.lower().split("x"))
@@ -187,7 +190,7 @@ def main() -> int:
         box = (box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy)
         source += f" resized to {width}x{height}"
     print(f"frames: {source}, {len(frames) - 1 - args.warmup} timed after {args.warmup} warm-up; "
-          f"device {args.device}; {os.cpu_count()} CPUs; load {os.getloadavg()[0]:.1f}")
+          f"device {args.device}; {os.cpu_count()} CPUs, {threads} torch thread(s); load {os.getloadavg()[0]:.1f}")
     failed = False
     with tempfile.TemporaryDirectory() as tmp:
         floor = transport_floor(frames, Path(tmp) / "echo.log")

@@ -18,8 +18,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from hog import cpu_hog
+
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking"
-HOG = "while True: pass"
 
 
 def child(frames: int, threads: str, sequence: str, warmup: int = 3) -> None:
@@ -71,8 +72,7 @@ def main() -> int:
     print("| hog | threads asked | torch threads | OMP_WAIT_POLICY | mean ms | median ms | p90 ms | fps | load avg |")
     print("|---|---|---|---|---|---|---|---|---|")
     for hog in ([False] if args.no_hog else [False, True]):
-        proc = subprocess.Popen([sys.executable, "-c", HOG]) if hog else None
-        try:
+        with cpu_hog(hog):
             for threads in args.threads:
                 for policy in args.policies:
                     got = measure(args.frames, threads, policy, args.sequence)
@@ -83,10 +83,6 @@ def main() -> int:
                     print(f"| {'yes' if hog else 'no'} | {asked} | {got['threads']} | {policy} | {mean:.1f} | "
                           f"{statistics.median(ms):.1f} | {p90:.1f} | {1e3 / mean:.1f} | "
                           f"{os.getloadavg()[0]:.1f} |", flush=True)
-        finally:
-            if proc is not None:
-                proc.kill()
-                proc.wait()
     return 0
 
 

@@ -1,15 +1,17 @@
 """Synchronous replay through the node's pipeline (random-weight tiny model: boxes are not judged, only the
 plumbing, the determinism and the scoring)."""
 import json
+import logging
 
 import numpy as np
 import pytest
+from rclpy.serialization import serialize_message
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.convert import convert_folder
 from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.replay import STAGES, replay
 from mambatrack_ros.bag.replay import main as replay_main
-from mambatrack_ros.bag.replay import replay
 from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
 from mambatrack_ros.tracking.tracker import TrackerConfig
@@ -53,6 +55,26 @@ def test_replay_is_deterministic_and_writes_inputs_and_outputs(config, flight_ba
     assert images.keys() == outputs.keys(), "each output is recorded at its image's record time"
     assert all(stamp_ns(d.header) == images[t] for t, d in outputs.items()), "headers copied from the images"
     assert [detections_to_tracks(d)[0].box for d in _detections(tmp_path / "b")] == list(b.boxes.values())
+    for summary in (a, b):
+        means = summary.stage_means()
+        assert list(means) == list(STAGES) and all(v >= 0 for v in means.values())
+        assert means["network"] > 0 and means["write"] > 0 and means["read"] > 0
+
+
+def test_truncated_image_is_rejected_with_a_warning_and_the_replay_goes_on(config, tmp_path, caplog):
+    with BagWriter(tmp_path / "cut") as w:
+        w.add_topic(T.IMAGE, T.IMAGE_TYPE)
+        w.write(T.ROI, 1_000_000_000, box_to_roi(tuple(FLIGHT.boxes[0])))
+        for i, frame in enumerate(FLIGHT.frames[:3]):
+            stamp = 1_000_000_000 * (i + 1)
+            raw = serialize_message(rgb_to_image(frame, make_header(stamp, "camera")))
+            w.write_raw(T.IMAGE, stamp, raw[:len(raw) // 2] if i == 1 else raw)
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.bag.replay"):
+        summary = replay(tmp_path / "cut", None, config, progress=False)
+    assert summary.frames == 2 and summary.rejected == 1
+    assert sorted(summary.boxes) == [1_000_000_000, 3_000_000_000]
+    assert any("truncated" in r.getMessage() for r in caplog.records)
+    assert summary.stage_means()["write"] == 0.0, "no output bag, nothing written"
 
 
 def test_sqlite3_compressed_without_prompt_topic(config, tmp_path):
@@ -69,12 +91,16 @@ def test_sqlite3_compressed_without_prompt_topic(config, tmp_path):
 def test_cli_prompt_and_roi_override_and_summary_json(config, flight_bag, tmp_path, capsys):
     rc = replay_main([str(flight_bag), "-o", str(tmp_path / "o"), "--prompt", "", "--roi", "60,40,20,20",
                       "--max-frames", "2", "--checkpoint", config.checkpoint, "--device", "cpu",
-                      "--enhance-mode", "never", "--threads", "1", "-q", "--summary-json", str(tmp_path / "s.json")])
+                      "--enhance-mode", "never", "--threads", "1", "-q", "--summary-json", str(tmp_path / "s.json"),
+                      "--no-images"])
     assert rc == 0
     out = capsys.readouterr().out
     assert "replayed 2 frames" in out and "AUC" in out
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["frames"] == 2 and summary["prompt"] == "" and summary["scores"]["num_frames"] == 2
+    assert list(summary["stage_ms_per_frame"]) == list(STAGES)
+    with BagReader(tmp_path / "o") as r:
+        assert T.IMAGE not in r.topics and r.counts[T.DETECTIONS] == 2 and T.GROUNDTRUTH in r.topics
     first = detections_to_tracks(_detections(tmp_path / "o")[0])[0]
     assert first.box == (60.0, 40.0, 20.0, 20.0), "the first frame reports the given ROI"
 

@@ -5,6 +5,10 @@ outputs are the node's outputs without its timing: no frame is dropped, and the 
 machine gives the same boxes (``ros2 bag play`` cannot promise that, rosbag2#1254). The output bag has the
 input topics and /detections (plus /enhanced_image, /debug_image when asked), each output at its image's
 record time. With ground truth in the bag, the OPE scores (AUC, P, P_norm) are printed.
+
+One pass over the bag: images are read as zero-copy views of their CDR bytes (as the node reads them), the
+ground truth is gathered on the way, and the time of each stage (read, decode, crop, enhance, network,
+post, outputs, write) is summed so the summary can say where a frame's time goes.
 """
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ import json
 import logging
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from itertools import groupby
 from pathlib import Path
@@ -21,18 +25,22 @@ from pathlib import Path
 import numpy as np
 
 from mambatrack_ros.bag import topics as T
-from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, BagWriter
 from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.evaluation.metrics import OPEScores, ope_scores
 from mambatrack_ros.node.pipeline import InputError, TrackingPipeline
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
 from msg_adapters import ImageFormatError, MessageFieldError, message_stamp_ns, roi_to_box, string_text
+from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.detections import detection_to_track, detections_to_tracks
 
 log = logging.getLogger(__name__)
 
 Box = tuple[float, float, float, float]
+STAGES = ("read", "decode", "crop", "enhance", "network", "post", "outputs", "write")
+"""Per-frame stages the summary times: bag read (all topics), image decode, the tracker's four, messages
+built from the result, bag write (the copied input topics and the outputs)."""
 
 
 @dataclass
@@ -55,6 +63,8 @@ class ReplaySummary:
     """Header stamp of each image -> reported box (None while lost or not started)."""
     groundtruth: dict[int, Box] = field(default_factory=dict, repr=False)
     scores: OPEScores | None = None
+    stage_ms: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0), repr=False)
+    """Milliseconds spent in each of STAGES over the whole replay."""
 
     @property
     def rate_hz(self) -> float:
@@ -67,10 +77,16 @@ class ReplaySummary:
         return {"mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)),
                 "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max())}
 
+    def stage_means(self) -> dict[str, float]:
+        """Mean milliseconds per processed frame of each stage."""
+        return {k: v / self.frames for k, v in self.stage_ms.items()} if self.frames else {}
+
     def to_dict(self) -> dict:
-        out = {k: v for k, v in asdict(self).items() if k not in ("frame_ms", "boxes", "groundtruth", "scores")}
+        skip = ("frame_ms", "boxes", "groundtruth", "scores", "stage_ms")
+        out = {k: v for k, v in asdict(self).items() if k not in skip}
         out["rate_hz"] = self.rate_hz
         out["frame_time"] = self.latency()
+        out["stage_ms_per_frame"] = self.stage_means()
         out["scores"] = None if self.scores is None else self.scores.to_dict(curves=False)
         return out
 
@@ -83,6 +99,7 @@ class ReplaySummary:
         if lat:
             lines.append(f"  per-frame time: mean {lat['mean_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, "
                          f"max {lat['max_ms']:.1f} ms")
+            lines.append("  per-frame stages (mean ms): " + ", ".join(f"{k} {v:.1f}" for k, v in self.stage_means().items()))
         if self.scores is not None:
             s = self.scores
             lines.append(f"  vs ground truth ({s.num_frames} frames): AUC {s.auc:.3f}, P {s.precision:.3f}, "
@@ -133,12 +150,14 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
            image_topic: str | None = None, prompt_topic: str | None = None, prompt: str | None = None,
            roi_topic: str | None = None, roi: Box | None = None, groundtruth_topic: str | None = None,
            want_enhanced: bool = False, want_debug: bool = False, storage: str = "mcap",
-           max_frames: int | None = None, progress: bool = True,
+           max_frames: int | None = None, progress: bool = True, copy_images: bool = True,
            on_frame: Callable[[int, object], None] | None = None) -> ReplaySummary:
     """Replay ``bag`` through a fresh pipeline; write ``output`` unless it is None.
 
     ``prompt`` / ``roi`` replace the bag's prompt / ROI topics. Without any initial box, the first
     ground-truth box starts the track. ``on_frame(stamp_ns, PipelineOutput)`` sees every frame.
+    ``copy_images=False`` leaves the input image topic out of the output bag (the other input topics and
+    the outputs stay): copying a 1280x720 rgb8 frame into an mcap bag costs several milliseconds.
     """
     with BagReader(bag) as reader:
         img_topic = choose_image_topic(reader, image_topic)
@@ -154,8 +173,8 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
         summary = ReplaySummary(str(reader.path), None if output is None else str(output), img_topic,
                                 prompt or "")
         writer = None if output is None else BagWriter(output, storage)
-        summary.groundtruth = read_groundtruth(reader, g_topic) if g_topic else {}
-        wanted = [t for t in (img_topic, p_topic, r_topic) if t]
+        wanted = [t for t in (img_topic, p_topic, r_topic, g_topic) if t]
+        stages = summary.stage_ms
         total = reader.counts[img_topic] if max_frames is None else min(max_frames, reader.counts[img_topic])
         bar = Progress(total, enabled=progress)
         started = roi is not None or r_topic is not None
@@ -166,23 +185,33 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
                     if topic in (T.DETECTIONS, T.ENHANCED, T.DEBUG):
                         log.warning("input topic %s is not copied: the output writes its own %s", topic, topic)
                         continue
+                    if topic == img_topic and not copy_images:
+                        continue
                     writer.add_topic(topic, reader.topics[topic], like=reader.connection(topic))
             copied = list(reader.topics) if writer is not None else wanted
-            # Messages recorded at the same instant: commands (prompt, ROI) before the image they belong to.
-            for _, same_time in groupby(reader.messages(copied), key=lambda m: m.stamp_ns):
+            # Messages recorded at the same instant: commands (prompt, ROI) and ground truth before the image
+            # they belong to.
+            for _, same_time in groupby(_timed(reader.messages(copied), stages), key=lambda m: m.stamp_ns):
                 batch = list(same_time)
                 if writer is not None:
+                    t_write = time.perf_counter()
                     for msg in batch:
                         if msg.topic in writer.topics:
                             writer.write_raw(msg.topic, msg.stamp_ns, msg.raw)
+                    stages["write"] += (time.perf_counter() - t_write) * 1e3
                 for msg in sorted(batch, key=lambda m: m.topic == img_topic):
                     if msg.topic == p_topic:
                         _apply_prompt(pipeline, string_text(reader.decode(msg)), summary)
                     elif msg.topic == r_topic:
                         _apply_roi(pipeline, reader.decode(msg))
+                    elif msg.topic == g_topic:
+                        det = reader.decode(msg)
+                        summary.groundtruth[message_stamp_ns(det)] = detection_to_track(det).box
                     elif msg.topic == img_topic and (max_frames is None or summary.frames < max_frames):
-                        image = reader.decode(msg)
-                        if not started:  # no ROI given: start from the first frame that has ground truth
+                        image = _image_view(msg, summary)
+                        if image is None:
+                            continue
+                        if not started:  # no ROI given: start from the first frame whose ground truth came
                             started = _start_from_groundtruth(pipeline, summary.groundtruth, image)
                         _process(pipeline, image, msg.stamp_ns, writer, summary, want_enhanced, want_debug,
                                  on_frame)
@@ -213,13 +242,34 @@ def _apply_roi(pipeline: TrackingPipeline, msg: object) -> None:
         log.warning("ROI topic: %s; the track goes on unchanged", err)
 
 
-def read_groundtruth(reader: BagReader, topic: str) -> dict[int, Box]:
-    """Header stamp -> ground-truth box, read up front (small messages) so any frame can look its box up."""
-    out: dict[int, Box] = {}
-    for msg in reader.messages([topic]):
-        det = reader.decode(msg)
-        out[message_stamp_ns(det)] = detection_to_track(det).box
-    return out
+def _timed(messages: Iterable[BagMessage], stages: dict[str, float]) -> Iterator[BagMessage]:
+    """``messages``, adding the time spent reading each one to ``stages["read"]``."""
+    it = iter(messages)
+    while True:
+        t0 = time.perf_counter()
+        msg = next(it, None)
+        stages["read"] += (time.perf_counter() - t0) * 1e3
+        if msg is None:
+            return
+        yield msg
+
+
+def _image_view(msg: BagMessage, summary: ReplaySummary) -> object | None:
+    """A zero-copy view of a bag image (the node reads its frames the same way); None, counted and
+    warned about, when its bytes are truncated."""
+    t0 = time.perf_counter()
+    try:
+        view = (image_from_cdr if msg.msgtype == T.IMAGE_TYPE else compressed_from_cdr)(msg.raw)
+    except ImageFormatError as err:
+        _reject(summary, f"image recorded at {msg.stamp_ns} ns", err)
+        return None
+    summary.stage_ms["decode"] += (time.perf_counter() - t0) * 1e3
+    return view
+
+
+def _reject(summary: ReplaySummary, what: str, err: ImageFormatError) -> None:
+    summary.rejected += 1
+    log.warning("%s ignored: %s", what, err)
 
 
 def _start_from_groundtruth(pipeline: TrackingPipeline, groundtruth: dict[int, Box], image: object) -> bool:
@@ -238,11 +288,16 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
     try:
         out = pipeline.process(image, want_enhanced=want_enhanced, want_debug=want_debug)
     except ImageFormatError as err:
-        summary.rejected += 1
-        log.warning("image at %d ns ignored: %s", stamp, err)
+        _reject(summary, f"image at {stamp} ns", err)
         return
     summary.frames += 1
     summary.frame_ms.append(sum(out.timings_ms.values()))
+    stages = summary.stage_ms
+    stages["decode"] += out.timings_ms["decode"]
+    stages["outputs"] += out.timings_ms["outputs"]
+    if out.result is not None:
+        for stage in ("crop", "enhance", "network", "post"):
+            stages[stage] += out.result.timings_ms[stage]
     tracks = detections_to_tracks(out.detections)
     if stamp in summary.boxes:
         summary.duplicate_stamps += 1
@@ -256,11 +311,13 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
         summary.lost += result.state is TrackState.LOST
         summary.enhanced += bool(result.enhanced)
     if writer is not None:
+        t0 = time.perf_counter()
         writer.write(T.DETECTIONS, record_ns, out.detections)
         if out.enhanced is not None:
             writer.write(T.ENHANCED, record_ns, out.enhanced)
         if out.debug is not None:
             writer.write(T.DEBUG, record_ns, out.debug)
+        stages["write"] += (time.perf_counter() - t0) * 1e3
     if on_frame is not None:
         on_frame(stamp, out)
 
@@ -311,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--groundtruth-topic", help=f"Detection2D ground truth (default: {T.GROUNDTRUTH} if present)")
     p.add_argument("--enhanced", action="store_true", help=f"also write the enhanced search crops ({T.ENHANCED})")
     p.add_argument("--debug-image", action="store_true", help=f"also write the annotated frames ({T.DEBUG})")
+    p.add_argument("--no-images", action="store_true", help="leave the input images out of the output bag "
+                   "(the other input topics and the outputs stay; much less to write for large frames)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--summary-json", type=Path, help="also write the summary as JSON here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -328,6 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          prompt_topic=args.prompt_topic, prompt=args.prompt, roi_topic=args.roi_topic,
                          roi=args.roi, groundtruth_topic=args.groundtruth_topic, want_enhanced=args.enhanced,
                          want_debug=args.debug_image, storage=args.storage, max_frames=args.max_frames,
+                         copy_images=not args.no_images,
                          progress=not args.quiet)
     except (BagError, ValueError, OSError) as err:
         print(f"mambatrack-replay: error: {err}", file=sys.stderr)
