@@ -1,6 +1,6 @@
 """End-to-end node latency against the bare tracker call on the same frames.
 
-    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--size 640x480]
+    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--size 640x480] [--threads N] [--hog]
 
 For each preset, per frame: ``Tracker.update`` timed in this process, then the same frame through the node
 in its own process over DDS (reliable, one frame in flight, so nothing is dropped), timed from the image
@@ -29,7 +29,8 @@ sys.path.insert(0, str(REPO / "test"))  # the DDS helpers the tests use
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
-from mambatrack_ros.runtime_threads import apply_threads, prepare_environment  # noqa: E402
+from hog import cpu_hog  # noqa: E402
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment  # noqa: E402
 
 prepare_environment()  # as the node does: this process's idle OpenMP threads must not spin beside it
 import cv2  # noqa: E402
@@ -63,7 +64,7 @@ def checkpoint_for(preset: str, tmp: Path) -> str:
 
 
 def paired(config: TrackerConfig, checkpoint: str, frames: list[np.ndarray], box, warmup: int,
-           log: Path) -> tuple[list[float], list[float], dict[str, float]]:
+           log: Path, threads: int) -> tuple[list[float], list[float], dict[str, float]]:
     """Per frame: the bare ``Tracker.update`` here, then the same frame through the node, so both see the
     same machine load (a shared 2-core machine drifts by 2x within a minute).
 
@@ -81,7 +82,8 @@ def paired(config: TrackerConfig, checkpoint: str, frames: list[np.ndarray], box
         detections = client.collect(Detection2DArray, "detections", 10, maxlen=100)
         diagnostics = client.collect(DiagnosticArray, "/diagnostics", 10, maxlen=1000)
         args = ["-m", "mambatrack_ros.node", "--ros-args", "-p", f"checkpoint:={checkpoint}", "-p",
-                f"device:={config.device}", "-p", "image_reliability:=reliable", "-p", "score_threshold:=0.0"]
+                f"device:={config.device}", "-p", "image_reliability:=reliable", "-p", "score_threshold:=0.0",
+                "-p", f"threads:={threads}"]
         with NodeProcess(args, log) as node:
             node.wait_for_log("mambatrack ready", timeout=300)
             client.wait_for_subscribers(camera)
@@ -180,8 +182,10 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--device", default="auto")
     parser.add_argument("--size", default="", help="resize frames to WxH (e.g. 640x480) to see transport cost")
+    parser.add_argument("--hog", action="store_true", help="run it all beside a CPU hog (one busy core)")
+    add_threads_argument(parser)  # here and in the node
     args = parser.parse_args()
-    threads = apply_threads(0)  # the node's default too
+    threads = apply_threads(args.threads)
     frames, box, source = load_frames(args.frames + 1)
     if args.size:
         width, height = (int(v) for v in args.size.lower().split("x"))
@@ -190,15 +194,17 @@ def main() -> int:
         box = (box[0] * sx, box[1] * sy, box[2] * sx, box[3] * sy)
         source += f" resized to {width}x{height}"
     print(f"frames: {source}, {len(frames) - 1 - args.warmup} timed after {args.warmup} warm-up; "
-          f"device {args.device}; {os.cpu_count()} CPUs, {threads} torch thread(s); load {os.getloadavg()[0]:.1f}")
+          f"device {args.device}; {os.cpu_count()} CPUs, {threads} torch thread(s); load {os.getloadavg()[0]:.1f}"
+          f"{'; beside a CPU hog' if args.hog else ''}")
     failed = False
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, cpu_hog(args.hog):
         floor = transport_floor(frames, Path(tmp) / "echo.log")
         print(f"\n[transport] image out, empty Detection2DArray back, no work   {summary(floor)}")
         for preset in args.presets:
             checkpoint = checkpoint_for(preset, Path(tmp))
             config = TrackerConfig(checkpoint=checkpoint, device=args.device, score_threshold=0.0)
-            bare, node, stages = paired(config, checkpoint, frames, box, args.warmup, Path(tmp) / f"{preset}.log")
+            bare, node, stages = paired(config, checkpoint, frames, box, args.warmup, Path(tmp) / f"{preset}.log",
+                                        threads)
             base = statistics.median(bare)
             added = statistics.median([n - b for n, b in zip(node, bare)])
             allowed = max(0.1 * base, 3.0)

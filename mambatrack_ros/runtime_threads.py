@@ -4,9 +4,10 @@ Why: torch's default is one intra-op thread per core whose idle threads spin-wai
 that waits for every thread, so when another process keeps one of two cores busy a frame took seconds
 (benchmarks/bench_threads.py: 2.4 s against ~0.05-0.1 s with OMP_WAIT_POLICY=PASSIVE, so that idle OpenMP
 threads sleep). PASSIVE only works when set before torch is imported: the commands call `prepare_environment`
-first thing (`mambatrack_ros.entry`, the node's main). Half the CPUs this process may run on (at least one)
-leaves room for the ROS executor, image decoding and the robot's other work; the inter-op pool is not used
-by inference and stays at one thread.
+first thing (`mambatrack_ros.entry`, the node's main). With it in place the default is every CPU this process
+may run on: on two cores beside a busy core, replay and the node ran 1.4-2.6x faster on two threads than on
+one. Without it (a library user who did not set it) the default is one thread, which cannot collapse. The
+inter-op pool is not used by inference and stays at one thread.
 """
 from __future__ import annotations
 
@@ -20,14 +21,18 @@ WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
 
 
 def default_threads() -> int:
-    """Half the CPUs this process may run on (its affinity, not the machine's count), at least 1."""
-    return max(1, len(os.sched_getaffinity(0)) // 2)
+    """Every CPU this process may run on (its affinity, not the machine's count) when idle OpenMP threads
+    sleep (OMP_WAIT_POLICY=PASSIVE), else 1: spinning threads collapse beside a busy core."""
+    if os.environ.get(WAIT_POLICY_ENV, "").strip().upper() == "PASSIVE":
+        return len(os.sched_getaffinity(0))
+    return 1
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     """The ``--threads`` option every tracking command has (the node's ``threads`` parameter)."""
     parser.add_argument("--threads", type=int, default=0,
-                        help="torch intra-op and OpenCV threads; 0 (default) = half the CPUs, at least 1")
+                        help="torch intra-op and OpenCV threads; 0 (default) = every CPU this process may use, "
+                             "or 1 when OMP_WAIT_POLICY is not PASSIVE")
 
 
 def prepare_environment() -> None:

@@ -25,5 +25,6 @@ mambatrack:
     publish_enhanced_image: true
     enabled: true
     diagnostics_period: 1.0     # seconds
-    # CPU threads of the worker (torch intra-op, OpenCV); 0 = half the CPUs, at least 1. Only read at start.
+    # CPU threads of the worker (torch intra-op, OpenCV); 0 = every CPU the node may use (1 when
+    # OMP_WAIT_POLICY is not PASSIVE, which the node sets unless told otherwise). Only read at start.
     threads: 0

@@ -5,6 +5,7 @@ the last one stops it with SIGINT.
 """
 from __future__ import annotations
 
+import os
 import statistics
 import time
 
@@ -131,7 +132,9 @@ def test_prompt_published_before_the_node_started_is_received(harness):
     harness.proc.wait_for_log(rf"prompt set: '{PROMPT}'", timeout=60)
 
 
-def test_threads_default_is_half_the_cpus(harness):
+def test_threads_default_is_every_cpu_as_the_node_makes_idle_threads_sleep(harness, monkeypatch):
+    # the node's main sets PASSIVE before torch loads, unless the environment already chose a policy
+    monkeypatch.setenv("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
     harness.proc.wait_for_log(rf"mambatrack ready: .* {default_threads()} thread\(s\)", timeout=5)
 
 

@@ -35,7 +35,8 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "publish_enhanced_image": (True, "Publish enhanced_image (only computed while someone subscribes)."),
     "enabled": (True, "Process images; the enable service sets this too."),
     "diagnostics_period": (1.0, "Seconds between /diagnostics messages (> 0)."),
-    "threads": (0, "torch and OpenCV threads of the worker, >= 0; 0 = half the CPUs (at least 1). Set at start only."),
+    "threads": (0, "torch and OpenCV threads of the worker, >= 0; 0 = every CPU the node may use (1 if OMP_WAIT_POLICY "
+                   "is not PASSIVE). Read at start only."),
 }
 TRACKER_FIELDS = ("checkpoint", "preset", "device", "enhance_mode", "enhance_threshold", "score_threshold",
                   "lost_frames", "size_rate")
