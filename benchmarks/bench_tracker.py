@@ -7,7 +7,7 @@ Uses the committed weights of a preset when present, else random weights of the 
 latency does not depend on the weight values; the table says which). `--mlle-scale` runs the enhancer at
 that `mlle_scale` instead of the checkpoint's own (same weights). Frames come from
 ``../shared/data/tracking/<sequence>`` (the script exits with a message when it is absent); the tracker is
-started on the sequence's first ground-truth box. Torch runs on 2 threads, like the target machine.
+started on the sequence's first ground-truth box. Threads as the commands set them (`--threads`, 0 = default).
 The peers are the evaluation's NanoTrack v2 (``nano``: ``cv2.TrackerNano``) and v3 (``nano3``: onnxruntime),
 timed through the same ``update`` that ``mambatrack-eval`` calls (RGB frame in, box out), with OpenCV and
 onnxruntime on the same thread count; a peer whose files or packages are missing is reported as skipped.
@@ -21,9 +21,12 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
-import torch
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
+
+prepare_environment()  # before torch is imported, as the commands do
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from mambatrack_ros.evaluation.trackers import build_tracker, check_available, parse_tracker_spec
 from mambatrack_ros.model.checkpoint import load_checkpoint
@@ -105,13 +108,13 @@ def print_presets(args: argparse.Namespace, sequence: Path) -> None:
                   f"{1e3 / mean:.1f} | {stages} |", flush=True)
 
 
-def print_peers(args: argparse.Namespace, sequence: Path) -> None:
+def print_peers(args: argparse.Namespace, sequence: Path, threads: int) -> None:
     frames, box = load_frames(sequence, 1 + args.warmup + args.frames)
     height, width = frames[0].shape[:2]
     print("| peer | frame | frames | mean ms | median ms | p90 ms | fps |\n|---|---|---|---|---|---|---|")
     for kind in args.peers:
         try:
-            name, times = peer_update_ms(kind, frames, box, args.warmup, args.threads)
+            name, times = peer_update_ms(kind, frames, box, args.warmup, threads)
         except (FileNotFoundError, RuntimeError) as exc:
             print(f"| {kind} | skipped: {exc} | | | | | |")
             continue
@@ -128,24 +131,23 @@ def main() -> int:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--sequence", default="uav123_10fps_boat1")
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=2)
+    add_threads_argument(parser)
     parser.add_argument("--mlle-scale", type=int, default=0, help="enhancer mlle_scale (0: the checkpoint's)")
     args = parser.parse_args()
     sequence = DATA / args.sequence
     if not sequence.is_dir():
         print(f"skipped: no frames at {sequence}")
         return 0
-    torch.set_num_threads(args.threads)
-    cv2.setNumThreads(args.threads)
+    threads = apply_threads(args.threads)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
-    print(f"sequence {args.sequence}, torch {torch.__version__}, {args.threads} threads, "
+    print(f"sequence {args.sequence}, torch {torch.__version__}, {threads} threads, "
           f"load average {load} (on a shared machine the figures scale with it)\n")
     if args.presets:
         print_presets(args, sequence)
     if args.presets and args.peers:
         print()
     if args.peers:
-        print_peers(args, sequence)
+        print_peers(args, sequence, threads)
     return 0
 
 
