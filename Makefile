@@ -22,6 +22,10 @@ export ROS_DOMAIN_ID
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/params/fastdds.xml
 export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+# The compiled scan kernel is cached per checkout: checkouts that share ~/.cache/torch_extensions rebuild
+# over each other (same module name, other sources or torch), and a process killed while holding torch's
+# build lock there leaves every later one waiting on it for ever.
+export TORCH_EXTENSIONS_DIR ?= $(VENV)/torch_extensions
 
 # Only what changes the built types; editing the build tooling does not reinstall over a venv in use.
 VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \

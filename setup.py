@@ -25,6 +25,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mambatrack_node = mambatrack_ros.node.__main__:main",
+            "mambatrack_lifecycle_node = mambatrack_ros.node.__main__:lifecycle_main",
             "mambatrack-info = mambatrack_ros.model.info:main",
             "mambatrack-replay = mambatrack_ros.bag.replay:main",
             "mambatrack-play = mambatrack_ros.bag.play:main",

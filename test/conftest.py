@@ -1,6 +1,7 @@
 """Test session set-up: DDS stays on loopback, on a domain of its own, with our Fast DDS profile."""
 import os
 import random
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,8 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
 os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+# The scan kernel cache of this venv (as the Makefile sets it), not one shared with other checkouts.
+os.environ.setdefault("TORCH_EXTENSIONS_DIR", str(Path(sys.prefix) / "torch_extensions"))
 
 
 @pytest.fixture(scope="session")

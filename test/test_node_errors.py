@@ -29,6 +29,7 @@ def test_worker_exception_is_reported_and_the_node_keeps_serving(tmp_path, capfd
     node = MambaTrackNode(context=context, parameter_overrides=[
         Parameter("checkpoint", value=random_checkpoint(tmp_path)), Parameter("device", value="cpu"),
         Parameter("diagnostics_period", value=0.2), Parameter("image_reliability", value="reliable")])
+    node.start()
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)

@@ -1,41 +1,122 @@
-"""``mambatrack_node`` and ``python -m mambatrack_ros.node``: run the node until SIGINT or SIGTERM."""
+"""``mambatrack_node`` / ``mambatrack_lifecycle_node`` (and ``python -m mambatrack_ros.node [--lifecycle]``).
+
+Stops cleanly on SIGINT or SIGTERM at any moment: rclpy's own signal handler would shut the context down
+under the worker (its next publish fails) and under the executor, so this module handles the signals
+itself. While loading (imports, model) a signal interrupts at once; once running it only sets a flag, the
+spin loop sees it within ``SPIN_PERIOD_S``, and the worker is stopped before the context goes away.
+Exit codes: 0 stopped, 1 could not start (the reason on one line), 2 bad command line.
+"""
 from __future__ import annotations
 
+import signal
 import sys
-import traceback
+from pathlib import Path
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+SPIN_PERIOD_S = 0.1
+LINGER_S = 0.3  # after the shutdown transition: time for its service answer to leave before the node goes
 
 
-def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast on bad args
+class StopSignal:
+    """SIGINT / SIGTERM: KeyboardInterrupt until ``defer()``, then only ``requested`` (checked by the loop)."""
 
+    def __init__(self) -> None:
+        self.requested = False
+        self._deferred = False
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        self.requested = True
+        if not self._deferred:
+            raise KeyboardInterrupt
+
+    def defer(self) -> None:
+        self._deferred = True
+
+
+def command_line_error(argv: list[str]) -> str | None:
+    """Why the command line cannot work (unknown arguments, a params file that is not there), or None."""
+    from rclpy.utilities import remove_ros_args
+
+    ros = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    for flag, value in zip(ros, ros[1:]):
+        if flag == "--params-file" and not Path(value).is_file():
+            return f"params file {value} not found"
     try:
-        node = MambaTrackNode()
+        extra = remove_ros_args(argv)[1:]
+    except RuntimeError as err:  # RCLInvalidROSArgsError, UnknownROSArgsError: rcl's text is the reason
+        return f"unknown or invalid ROS arguments: {err}"
+    if extra:
+        return f"unrecognized arguments: {' '.join(extra)} (node options go after --ros-args, e.g. -p name:=value)"
+    return None
+
+
+def main(args: list[str] | None = None, managed: bool = False) -> int:
+    stop = StopSignal()
+    argv = list(sys.argv if args is None else args)
+    prog = Path(argv[0]).name if argv else "mambatrack_node"
+    node = None
+    try:
+        import rclpy
+        import rclpy.logging
+        from rclpy.signals import SignalHandlerOptions
+
+        if "--lifecycle" in argv:  # python -m mambatrack_ros.node --lifecycle
+            argv.remove("--lifecycle")
+            managed = True
+        problem = command_line_error(argv)
+        if problem is not None:
+            print(f"{prog}: error: {problem}", file=sys.stderr)
+            return 2
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast
+
+        node = MambaTrackNode(managed=managed)
+        if not managed:
+            node.start()
     except KeyboardInterrupt:
-        rclpy.try_shutdown()
+        _teardown(node, None)
         return 0
     except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA requested but absent
+        import traceback
+
         # ValueError: a parameter; RuntimeError: CheckpointError or CUDA absent. Their text says it all.
         detail = "" if isinstance(err, (ValueError, RuntimeError)) else "\n" + traceback.format_exc()
         rclpy.logging.get_logger("mambatrack").fatal(f"cannot start: {type(err).__name__}: {err}{detail}")
-        rclpy.try_shutdown()
+        _teardown(node, None)
         return 1
+    stop.defer()
+    from rclpy.executors import SingleThreadedExecutor
+
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        while not stop.requested and not node.finalized.is_set():
+            executor.spin_once(timeout_sec=SPIN_PERIOD_S)
+        if node.finalized.is_set():
+            executor.spin_once(timeout_sec=LINGER_S)
     finally:
-        node.close()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-        node.get_logger().info("mambatrack stopped")
+        _teardown(node, executor)
+    rclpy.logging.get_logger("mambatrack").info("mambatrack stopped")
     return 0
+
+
+def _teardown(node, executor) -> None:
+    """Worker first, then executor, node and context: nothing publishes on a context that is gone."""
+    import rclpy
+
+    if node is not None:
+        node.close()
+    if executor is not None:
+        executor.shutdown()
+    if node is not None:
+        node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def lifecycle_main(args: list[str] | None = None) -> int:
+    """``mambatrack_lifecycle_node``: the managed node, unconfigured until a manager configures it."""
+    return main(args, managed=True)
 
 
 if __name__ == "__main__":

@@ -89,9 +89,18 @@ class Mailbox:
             return work
 
     def close(self) -> None:
+        """Make ``take`` return None (the worker stops); commands posted meanwhile wait for ``reopen``."""
         with self._cond:
             self._closed = True
             self._cond.notify_all()
+
+    def reopen(self) -> None:
+        """Accept work again after ``close``; frames from before are stale and dropped, commands kept."""
+        with self._cond:
+            for waiting in (self._frame, self._start_frame):
+                self.dropped += waiting is not None
+            self._frame = self._start_frame = None
+            self._closed = False
 
     def _pending(self) -> bool:
         return self._closed or self._reset or self._frame is not None or self._start_frame is not None \

@@ -15,7 +15,9 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.publisher import Publisher
+from rclpy.service import Service
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image, RegionOfInterest
 from std_msgs.msg import String
@@ -78,54 +80,142 @@ def _plain(value: Any) -> Any:
     return list(value) if isinstance(value, array.array) else value
 
 
-class MambaTrackNode(Node):
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__("mambatrack", **kwargs)
+class MambaTrackNode(LifecycleNode):
+    """The tracker node; one class for both entry points.
+
+    ``managed=True`` (``mambatrack_lifecycle_node``): a ROS 2 managed node with the standard lifecycle
+    services; configure loads the model, activate opens the topics and starts the worker, deactivate closes
+    them (no frame is processed or published while inactive, the model stays), cleanup frees the model.
+    ``managed=False`` (``mambatrack_node``): no lifecycle services; ``start()`` configures and activates.
+    """
+
+    def __init__(self, *, managed: bool = False, **kwargs: Any) -> None:
+        super().__init__("mambatrack", enable_communication_interface=managed, **kwargs)
+        self._managed = managed
         self._routes = route_to_ros(self.get_logger())
         for name, (default, description) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(description=description, dynamic_typing=True))
-        self._settings: NodeSettings = settings_from_values(self._parameter_values())
+        self._settings: NodeSettings | None = None
+        self._pipeline: TrackingPipeline | None = None
+        self._configure_error: Exception | None = None
         self._throttle = LogThrottle()
         self._stats = NodeStats()
         self._mailbox = Mailbox()
+        self._worker: threading.Thread | None = None
+        self._endpoints: list = []  # what activate created and deactivate destroys
+        self._image_subs: list = []
+        self._diag_timer = None
         self._last_state = TrackState.IDLE
         self._last_score: float | None = None
         self._last_enhanced = False
-        self._pipeline = TrackingPipeline(self._settings.tracker, None, self._settings.initial_prompt,
-                                          self._settings.max_prompt_length)
-        if self._settings.initial_roi is not None:  # through the mailbox, so it starts on the first frame received
-            self._mailbox.post_roi(self._settings.initial_roi)
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.finalized = threading.Event()
+        """Set by the shutdown transition: the process may exit."""
+        self.add_on_set_parameters_callback(self._on_set_parameters)
 
+    # --- life cycle ---------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """configure + activate, for the plain node; raises the reason when the model cannot be loaded."""
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise self._configure_error or RuntimeError("configure failed")
+        if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:
+            raise RuntimeError("activate failed")
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Validate the parameters and load the model and prompt encoder (the slow part, done once)."""
+        self._configure_error = None
+        try:
+            settings = settings_from_values(self._parameter_values())
+            pipeline = TrackingPipeline(settings.tracker, settings.initial_roi, settings.initial_prompt,
+                                        settings.max_prompt_length)
+        except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA asked for but absent
+            self._configure_error = err
+            if self._managed:  # the plain node's caller reports it (one line, then exits)
+                self.get_logger().error(f"configure failed, still unconfigured: {type(err).__name__}: {err}")
+            return TransitionCallbackReturn.FAILURE
+        self._settings, self._pipeline = settings, pipeline
+        if self._managed:
+            self.get_logger().info(f"configured: checkpoint {settings.tracker.checkpoint!r} on {pipeline.device}")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Open the topics and services and start the worker."""
+        s = self._settings
         self._detections_pub = self.create_publisher(Detection2DArray, "detections", DETECTIONS_QOS)
         self._enhanced_pub = self.create_publisher(Image, "enhanced_image", IMAGE_OUT_QOS)
         self._debug_pub = self.create_publisher(Image, "debug_image", IMAGE_OUT_QOS)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", DIAGNOSTICS_QOS)
-        self._image_subs: list = []
+        self._endpoints = [self._detections_pub, self._enhanced_pub, self._debug_pub, self._diagnostics_pub,
+                           self.create_subscription(String, "prompt", self._on_prompt, PROMPT_QOS),
+                           self.create_subscription(RegionOfInterest, "init_roi", self._on_roi, COMMAND_QOS),
+                           self.create_service(SetBool, "enable", self._on_enable),
+                           self.create_service(Trigger, "reset", self._on_reset)]
         self._subscribe_images()
-        self.create_subscription(String, "prompt", self._on_prompt, PROMPT_QOS)
-        self.create_subscription(RegionOfInterest, "init_roi", self._on_roi, COMMAND_QOS)
-        self.create_service(SetBool, "enable", self._on_enable)
-        self.create_service(Trigger, "reset", self._on_reset)
-        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self._diag_timer = self.create_timer(self._settings.diagnostics_period, self._publish_diagnostics,
-                                             clock=self._steady)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._start_diagnostics_timer()
+        self._mailbox.reopen()
         self._worker = threading.Thread(target=self._work_loop, name="mambatrack-worker", daemon=True)
         self._worker.start()
-        s = self._settings
         self.get_logger().info(
             f"mambatrack ready: checkpoint {s.tracker.checkpoint!r} on {self._pipeline.device}, "
             f"enhance {s.tracker.enhance_mode}, image QoS {s.image_reliability} depth 1"
             f"{' (+ image/compressed)' if s.subscribe_compressed else ''}, "
             f"{'waiting for init_roi' if s.initial_roi is None else f'initial ROI {s.initial_roi}'}")
+        return TransitionCallbackReturn.SUCCESS
 
-    # --- life cycle ---------------------------------------------------------------------------------------
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Stop the worker (it finishes the frame in hand) and close the topics; the model stays loaded."""
+        self._close_endpoints()
+        if self._managed:
+            self.get_logger().info("deactivated: no frames are processed until activate")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """Free the model; pending commands go with it."""
+        self._pipeline, self._settings, self._mailbox = None, None, Mailbox()
+        self._last_state, self._last_score = TrackState.IDLE, None
+        if self._managed:
+            self.get_logger().info("cleaned up: model freed")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._close_endpoints()
+        self._pipeline = None
+        self.finalized.set()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        """An unexpected exception in a transition: back to unconfigured, with nothing open."""
+        self._close_endpoints()
+        self._pipeline, self._settings = None, None
+        self.get_logger().error(f"lifecycle transition failed from {state.label}; back to unconfigured")
+        return TransitionCallbackReturn.SUCCESS
 
     def close(self) -> None:
-        """Stop the worker (it finishes the frame in hand) and unhook logging; call before destroy_node."""
-        self._mailbox.close()
-        self._worker.join(timeout=30.0)
+        """Stop the worker and unhook logging; call before destroy_node (and before the context goes)."""
+        self._close_endpoints()
         unroute(self._routes)
+
+    def _close_endpoints(self) -> None:
+        self._mailbox.close()
+        if self._worker is not None:
+            self._worker.join(timeout=30.0)
+            self._worker = None
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        for sub in self._image_subs:
+            self.destroy_subscription(sub)
+        self._image_subs = []
+        for entity in self._endpoints:
+            destroy = {Publisher: self.destroy_publisher, Service: self.destroy_service}.get(
+                type(entity), self.destroy_subscription)
+            destroy(entity)
+        self._endpoints = []
+
+    @property
+    def active(self) -> bool:
+        return self._worker is not None
 
     def _parameter_values(self) -> dict[str, Any]:
         return {name: _plain(self.get_parameter(name).value) for name in PARAMETERS}
@@ -139,6 +229,12 @@ class MambaTrackNode(Node):
         if self._settings.subscribe_compressed:
             self._image_subs.append(self.create_subscription(CompressedImage, "image/compressed",
                                                              self._on_compressed, qos, raw=True))
+
+    def _start_diagnostics_timer(self) -> None:
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+        self._diag_timer = self.create_timer(self._settings.diagnostics_period, self._publish_diagnostics,
+                                             clock=self._steady)
 
     # --- executor side --------------------------------------------------------------------------------------
 
@@ -182,14 +278,19 @@ class MambaTrackNode(Node):
         return answer(response, True, "reset: idle until the next init_roi")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection."""
+        """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection.
+
+        Unconfigured, nothing is loaded to apply them to: configure validates them.
+        """
+        old = self._settings
+        if old is None or self._pipeline is None:
+            return SetParametersResult(successful=True)
         values = self._parameter_values()
         values.update({p.name: _plain(p.value) for p in params if p.name in PARAMETERS})
         try:
             new = settings_from_values(values)
         except ValueError as err:
             return SetParametersResult(successful=False, reason=str(err))
-        old = self._settings
         if new.tracker != old.tracker:
             try:
                 self._pipeline.reconfigure(new.tracker)
@@ -197,16 +298,15 @@ class MambaTrackNode(Node):
                 return SetParametersResult(successful=False, reason=f"cannot apply tracker settings: {err}")
         self._settings = new
         self._pipeline.max_prompt_chars = new.max_prompt_length
-        if (new.image_reliability, new.subscribe_compressed) != (old.image_reliability, old.subscribe_compressed):
-            self._subscribe_images()
+        if self.active:
+            if (new.image_reliability, new.subscribe_compressed) != (old.image_reliability, old.subscribe_compressed):
+                self._subscribe_images()
+            if new.diagnostics_period != old.diagnostics_period:
+                self._start_diagnostics_timer()
         if new.initial_roi is not None and new.initial_roi != old.initial_roi:
             self._mailbox.post_roi(new.initial_roi)
         if new.initial_prompt and new.initial_prompt != old.initial_prompt:
             self._mailbox.post_prompt(new.initial_prompt)
-        if new.diagnostics_period != old.diagnostics_period:
-            self.destroy_timer(self._diag_timer)
-            self._diag_timer = self.create_timer(new.diagnostics_period, self._publish_diagnostics,
-                                                 clock=self._steady)
         changed = sorted(p.name for p in params if p.name in PARAMETERS)
         if changed:
             self.get_logger().info(f"parameters applied: {', '.join(changed)}")
