@@ -1,11 +1,13 @@
 """The player drives the live node in another process over real DDS; the recorder captures its detections;
 the recorder command records what the player publishes."""
 import threading
+import time
 
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.bag import topics as T
@@ -99,3 +101,23 @@ def test_record_command_records_the_player(tmp_path):
         assert r.counts[T.IMAGE] == 3 and r.counts[T.PROMPT] == 1 and r.counts["/clock"] >= 3
         frames = [frame_of(r.decode(m)) for m in r.messages([T.IMAGE])]
     assert all(np.array_equal(f, moving_square(i)) for i, f in enumerate(frames))
+
+
+def test_recorder_started_first_gets_the_latched_roi(tmp_path):
+    """The node's init_roi subscription puts the topic on the graph before the player exists; the recorder
+    must still subscribe like the (latched) publisher, or it misses the ROI the player sends as it starts."""
+    _bag(tmp_path / "in", frames=1)
+    with RosClient("roi_reader") as node_side, RosClient("recorder") as rec:
+        node_side.collect(RegionOfInterest, T.ROI, 10)  # volatile, as the node's
+        recorder = BagRecorder(rec.node, tmp_path / "rec", [T.ROI])
+        wait_until(lambda: T.ROI in dict(rec.node.get_topic_names_and_types()), 15, what="the ROI topic on the graph")
+        time.sleep(1.0)  # several discovery periods of the recorder
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--topics", T.ROI,
+                              "--linger", "3"], tmp_path / "play.log")
+        with player:
+            player.proc.wait(60)
+        wait_until(lambda: recorder.counts.get(T.ROI) == 1, 10, what="the latched ROI recorded")
+        rec.executor.shutdown(timeout_sec=2.0)
+        recorder.close()
+    with BagReader(tmp_path / "rec") as r:
+        assert r.counts[T.ROI] == 1

@@ -1,6 +1,7 @@
 """Synchronous replay through the node's pipeline (random-weight tiny model: boxes are not judged, only the
 plumbing, the determinism and the scoring)."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,3 +111,25 @@ def test_roi_recorded_with_its_image_applies_to_that_image(config, tmp_path):
         w.write(T.ROI, 5_000_000_000, box_to_roi((50, 30, 20, 20)))
     summary = replay(tmp_path / "same", None, config, progress=False)
     assert summary.boxes == {5_000_000_000: (50.0, 30.0, 20.0, 20.0)}
+
+
+def test_replays_that_track_nothing_fail_with_the_reason(config, tmp_path, capsys):
+    bad = TrackerConfig(checkpoint=str(tmp_path / "no_such.pt"))
+    with BagWriter(tmp_path / "empty") as w:  # topics, no messages
+        w.add_topic(T.IMAGE, "sensor_msgs/msg/Image")
+        w.add_topic(T.ROI, "sensor_msgs/msg/RegionOfInterest")
+    with pytest.raises(BagError, match="image topic /camera/image has no messages"):
+        replay(tmp_path / "empty", None, bad, progress=False)
+    assert replay_main([str(tmp_path / "empty"), "--no-output", "-q"]) == 1
+    assert "has no messages" in capsys.readouterr().err
+    common = ["--no-output", "-q", "--checkpoint", config.checkpoint, "--device", "cpu", "--enhance-mode", "never"]
+    assert replay_main([str(_flight(tmp_path)), "--roi", "5000,10,20,20",
+                        *common]) == 1
+    assert "nothing was tracked in 2 frames" in capsys.readouterr().err
+    assert replay_main([str(_flight(tmp_path, "ok")), "--roi", "60,40,20,20", *common]) == 0
+
+
+def _flight(tmp_path: Path, name: str = "two") -> Path:
+    path = tmp_path / name
+    write_tracking_bag(path, FLIGHT.frames[:2], FLIGHT.fps)
+    return path

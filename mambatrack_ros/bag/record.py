@@ -120,6 +120,10 @@ class BagRecorder:
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self._subs or not self._wanted(topic):
                 continue
+            if not self.node.get_publishers_info_by_topic(topic):
+                # Only subscribers so far (the node's init_roi, say): the QoS must follow the publisher,
+                # or a volatile reader made now would miss a latched message published before it matched.
+                continue
             self._subs[topic] = None  # decided once: recorded from now on, or refused with one warning
             if len(types) != 1:
                 log.warning("topic %s has several types %s; not recorded", topic, types)

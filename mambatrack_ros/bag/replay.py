@@ -43,6 +43,8 @@ class ReplaySummary:
     image_topic: str
     prompt: str
     frames: int = 0
+    starts: int = 0
+    """Frames that (re)started a track from a ROI or the ground truth."""
     tracked: int = 0
     lost: int = 0
     enhanced: int = 0
@@ -72,6 +74,15 @@ class ReplaySummary:
         out["frame_time"] = self.latency()
         out["scores"] = None if self.scores is None else self.scores.to_dict(curves=False)
         return out
+
+    def failure(self) -> str | None:
+        """Why this replay did not track anything, or None: a replay that tracked nothing must not pass."""
+        if not self.frames:
+            return f"no image of {self.image_topic} could be decoded ({self.rejected} rejected)"
+        if not self.starts:
+            return (f"nothing was tracked in {self.frames} frames: the start box never fit an image "
+                    "(see the warning above); give one inside the image with --roi x,y,w,h")
+        return None
 
     def text(self) -> str:
         lines = [f"replayed {self.frames} frames of {self.image_topic} from {self.bag} in {self.seconds:.1f} s "
@@ -141,6 +152,9 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
     """
     with BagReader(bag) as reader:
         img_topic = choose_image_topic(reader, image_topic)
+        if reader.counts[img_topic] == 0:
+            raise BagError(f"bag {reader.path}: the image topic {img_topic} has no messages; it has: "
+                           f"{reader.describe()}")
         p_topic = None if prompt is not None else _optional_topic(reader, prompt_topic, T.PROMPT, T.STRING_TYPE)
         r_topic = None if roi is not None else _optional_topic(reader, roi_topic, T.ROI, T.ROI_TYPE)
         g_topic = _optional_topic(reader, groundtruth_topic, T.GROUNDTRUTH, T.DETECTION_TYPE)
@@ -241,6 +255,7 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
         log.warning("image at %d ns ignored: %s", stamp, err)
         return
     summary.frames += 1
+    summary.starts += out.started
     summary.frame_ms.append(sum(out.timings_ms.values()))
     tracks = detections_to_tracks(out.detections)
     if stamp in summary.boxes:
@@ -332,6 +347,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(summary.text())
     if args.summary_json:
         args.summary_json.write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
+    failure = summary.failure()
+    if failure is not None:
+        print(f"mambatrack-replay: error: {failure}", file=sys.stderr)
+        return 1
     return 0
 
 
