@@ -59,3 +59,17 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(BagError, match="not found at"):
         demo_checkpoint(str(tmp_path / "absent.pt"))
     assert demo_checkpoint("tiny") == "tiny"  # the committed default weights
+
+
+def test_demo_finds_the_dds_profile_in_an_install_else_the_source_tree(tmp_path, monkeypatch):
+    from mambatrack_ros.bag.demo import PACKAGE_ROOT, installed_file
+
+    monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
+    assert installed_file("params/fastdds.xml") == PACKAGE_ROOT / "params" / "fastdds.xml"
+    (tmp_path / "share/ament_index/resource_index/packages").mkdir(parents=True)  # an install prefix's layout
+    (tmp_path / "share/ament_index/resource_index/packages/mambatrack_ros").touch()
+    (tmp_path / "share/mambatrack_ros/params").mkdir(parents=True)
+    (tmp_path / "share/mambatrack_ros/params/fastdds.xml").write_text("<dds/>")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
+    assert installed_file("params/fastdds.xml") == tmp_path / "share/mambatrack_ros/params/fastdds.xml"
+    assert installed_file("params/no_such.xml") is None

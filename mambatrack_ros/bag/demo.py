@@ -44,13 +44,33 @@ PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 STAMP_FILE = "demo_bag.json"
 
 
+def installed_file(relative: str) -> Path | None:
+    """A file the package installs to share/mambatrack_ros (a colcon install), else the source tree's copy."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        share = Path(get_package_share_directory("mambatrack_ros")) / relative
+        if share.is_file():
+            return share
+    except (ImportError, LookupError, OSError):  # no ament index, AMENT_PREFIX_PATH unset, not installed
+        pass
+    source = PACKAGE_ROOT / relative
+    return source if source.is_file() else None
+
+
 def ros_environment() -> None:
     """Keep DDS on this machine, on a domain of its own, with our shared-memory profile (unless set)."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-    profile = PACKAGE_ROOT / "params" / "fastdds.xml"
-    if profile.is_file():
-        os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" in os.environ:
+        return
+    profile = installed_file("params/fastdds.xml")
+    if profile is None:
+        print("mambatrack-demo: warning: params/fastdds.xml found neither in share/mambatrack_ros nor in the "
+              "source tree; camera frames over 512 KiB go over UDP (set FASTRTPS_DEFAULT_PROFILES_FILE)",
+              file=sys.stderr)
+    else:
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
 
 
 def demo_bag(folder: Path, config: NightFlightConfig, seed: int) -> tuple[Path, bool]:
