@@ -121,3 +121,18 @@ def test_recorder_started_first_gets_the_latched_roi(tmp_path):
         recorder.close()
     with BagReader(tmp_path / "rec") as r:
         assert r.counts[T.ROI] == 1
+
+
+def test_player_loop_sends_the_clock_back_to_the_bag_start(tmp_path):
+    _bag(tmp_path / "in", frames=2)
+    with RosClient("loop_test") as client:
+        clock = client.collect(Clock, "/clock", maxlen=5000)
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--loop", "--rate", "4",
+                              "--lead", "0"], tmp_path / "play.log")
+        with player:
+            def went_back() -> bool:
+                ticks = [stamp_ns(m.clock) for m in clock.messages]
+                return any(b < a for a, b in zip(ticks, ticks[1:]))
+            wait_until(went_back, 30, what="/clock going back at the start of the second pass")
+            assert player.stop() == 0, player.log_text()
+    assert "in a loop" in player.log_text()

@@ -313,6 +313,38 @@ def test_use_sim_time_stamps_and_latency_follow_the_ros_clock(harness):
         harness.client.node.destroy_publisher(clock)
 
 
+def test_clock_going_back_resets_the_track_and_the_latencies(harness):
+    """A bag played with --loop under use_sim_time: /clock jumps back to the bag's start."""
+    clock = harness.client.publisher(Clock, "/clock", RELIABLE)
+    later, earlier = 3_000 * 10**9, 2_000 * 10**9
+    assert harness.set_parameter("use_sim_time", True)[0]
+    try:
+        harness.client.wait_for_subscribers(clock)
+        clock.publish(Clock(clock=make_header(later).stamp))
+        harness.roi_pub.publish(box_to_roi(ROI))
+        k = 0
+        deadline = time.monotonic() + 90
+        while not harness.result(harness.image(stamp=later - 50_000_000 + k)).detections:
+            assert time.monotonic() < deadline, "not tracking on sim time"
+            k += 1
+        mark = harness.proc.mark()
+        clock.publish(Clock(clock=make_header(earlier).stamp))
+        harness.proc.wait_for_log(r"ROS time jumped back 1000.000 s .*track reset", timeout=30, start=mark)
+        assert not harness.result(harness.image(stamp=earlier - 50_000_000)).detections, "idle after the jump"
+        k = 1
+        while True:  # the next windows hold only latencies of the new timeline: 50 ms, none negative
+            harness.result(harness.image(stamp=earlier - 50_000_000 + k))
+            try:
+                harness.status(lambda s: s.values.get("latency_ms_max") == "50", timeout=2)
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "latency statistics not restarted"
+                k += 1
+    finally:
+        assert harness.set_parameter("use_sim_time", False)[0]
+        harness.client.node.destroy_publisher(clock)
+
+
 def test_flood_of_1080p_frames_keeps_memory_and_latency_bounded(harness):
     """60 Hz of 1920x1080 rgb8 for 10 s: the node must drop, not queue."""
     big_h, big_w = 1080, 1920

@@ -166,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lead", type=float, default=0.5, metavar="SECONDS",
                    help="wait this long between a prompt / ROI that precedes the first image and that image "
                         "(default 0.5: the node must have the ROI before its frame)")
+    p.add_argument("--loop", action="store_true",
+                   help="play the bag again and again until interrupted (/clock goes back to its start each time)")
     p.add_argument("--linger", type=float, default=0.5, metavar="SECONDS",
                    help="keep the publishers up this long after the last message (reliable delivery)")
     return p
@@ -191,15 +193,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             missing = player.wait_for_subscribers(args.wait_subscribers, args.wait_topics)
             if missing:
                 log.warning("no subscriber after %.1f s on %s; playing anyway", args.wait_subscribers, missing)
-        print(f"playing {args.bag} at rate {args.rate:g}: {reader.describe()}", flush=True)
+        print(f"playing {args.bag} at rate {args.rate:g}{' in a loop' if args.loop else ''}: {reader.describe()}",
+              flush=True)
         stats = player.play()
+        while args.loop:
+            stats = player.play()
         time.sleep(max(args.linger, 0.0))
     except (BagError, ValueError) as err:
         print(f"mambatrack-play: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("mambatrack-play: interrupted", file=sys.stderr)
-        return 130
+        return 0 if args.loop else 130  # a loop ends no other way
     finally:
         reader.close()
         node.destroy_node()

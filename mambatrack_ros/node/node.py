@@ -14,7 +14,8 @@ from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.clock import Clock, ClockType
+from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
+from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.publisher import Publisher
 from rclpy.service import Service
@@ -111,6 +112,10 @@ class MambaTrackNode(LifecycleNode):
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
         """Set by the shutdown transition: the process may exit."""
+        # Sim time going back (a bag played with --loop): the track and the latencies belong to the old timeline.
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=False),
+            post_callback=self._on_clock_jump)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # --- life cycle ---------------------------------------------------------------------------------------
@@ -277,6 +282,13 @@ class MambaTrackNode(LifecycleNode):
         self.get_logger().info("reset requested: tracking stops until the next init_roi")
         return answer(response, True, "reset: idle until the next init_roi")
 
+    def _on_clock_jump(self, jump: TimeJump) -> None:
+        self._mailbox.post_reset()
+        self._stats.clear_latencies()
+        self.get_logger().warning(
+            f"ROS time jumped back {-jump.delta.nanoseconds / 1e9:.3f} s (a bag restarted?): track reset and latency "
+            "statistics restarted; idle until the next init_roi")
+
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection.
 
@@ -391,7 +403,8 @@ class MambaTrackNode(LifecycleNode):
             self._debug_pub.publish(out.debug)
         stages = {"wait": (start - posted_at) * 1e3, **out.timings_ms,
                   "publish": (time.perf_counter() - start) * 1e3 - sum(out.timings_ms.values())}
-        self._stats.processed((self.get_clock().now().nanoseconds - out.stamp_ns) / 1e6, stages)
+        latency_ms = (self.get_clock().now().nanoseconds - out.stamp_ns) / 1e6
+        self._stats.processed(latency_ms if latency_ms >= 0 else None, stages)
         result = out.result
         state = TrackState.IDLE if result is None else result.state
         if out.started:

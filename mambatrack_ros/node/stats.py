@@ -44,12 +44,19 @@ class NodeStats:
     def received(self) -> None:
         self._add(0)
 
-    def processed(self, latency_ms: float, stages_ms: dict[str, float]) -> None:
+    def processed(self, latency_ms: float | None, stages_ms: dict[str, float]) -> None:
+        """One frame done; ``latency_ms`` None when it has none (stamped after the clock's now: a clock jump)."""
         with self._lock:
-            self._latencies.append(latency_ms)
+            if latency_ms is not None:
+                self._latencies.append(latency_ms)
             for name, value in stages_ms.items():
                 self._stage_sums[name] = self._stage_sums.get(name, 0.0) + value
         self._add(1)
+
+    def clear_latencies(self) -> None:
+        """Forget the window's latencies (the clock they were measured against has jumped)."""
+        with self._lock:
+            self._latencies.clear()
 
     def rejected(self) -> None:
         self._add(2)
