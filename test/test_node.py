@@ -281,6 +281,17 @@ def test_parameters_are_validated_and_applied_at_run_time(harness):
     assert harness.status(lambda s: s.values.get("enhancer") == "off").values["device"] == "cpu"
 
 
+def test_corrupt_checkpoint_at_run_time_is_rejected_and_the_old_model_keeps_tracking(harness, tmp_path):
+    track_id = detections_to_tracks(harness.tracking())[0].track_id
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"PK\x03\x04" + bytes(range(256)) * 20)  # a zip header, then garbage
+    ok, reason = harness.set_parameter("checkpoint", str(corrupt))
+    assert not ok and str(corrupt) in reason and "not a PyTorch checkpoint" in reason, reason
+    for _ in range(3):
+        (track,) = detections_to_tracks(harness.tracking())
+        assert track.track_id == track_id, "the same track goes on, on the old model"
+
+
 def test_diagnostics_report_state_rate_latency_drops_device(harness):
     harness.tracking()
     status = harness.status(lambda s: s.values.get("state") == "tracking" and s.values.get("latency_ms_mean"))

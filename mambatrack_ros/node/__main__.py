@@ -61,6 +61,8 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
         import rclpy.logging
         from rclpy.signals import SignalHandlerOptions
 
+        from mambatrack_ros.node.shm import clean_dead_segments
+
         if "--lifecycle" in argv:  # python -m mambatrack_ros.node --lifecycle
             argv.remove("--lifecycle")
             managed = True
@@ -68,7 +70,11 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
         if problem is not None:
             print(f"{prog}: error: {problem}", file=sys.stderr)
             return 2
+        freed = clean_dead_segments()  # before this process's own participant exists
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+        if freed:
+            rclpy.logging.get_logger("mambatrack").info(
+                f"removed {freed / 2**20:.0f} MiB of Fast DDS shared memory left in /dev/shm by killed processes")
         from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast
 
         node = MambaTrackNode(managed=managed)
