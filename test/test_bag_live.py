@@ -136,3 +136,17 @@ def test_player_loop_sends_the_clock_back_to_the_bag_start(tmp_path):
             wait_until(went_back, 30, what="/clock going back at the start of the second pass")
             assert player.stop() == 0, player.log_text()
     assert "in a loop" in player.log_text()
+
+
+def test_player_warns_once_per_topic_about_frames_larger_than_the_shm_segment(tmp_path, monkeypatch, caplog):
+    _bag(tmp_path / "in", frames=3)  # 320x240 rgb8: 230 kB a frame
+    profile = tmp_path / "small_shm.xml"
+    profile.write_text("<dds><profiles><transport_descriptors><transport_descriptor><transport_id>s</transport_id>"
+                       "<type>SHM</type><segment_size>100000</segment_size></transport_descriptor>"
+                       "</transport_descriptors></profiles></dds>")
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))  # read by the player's check only
+    with RosClient("oversize_test") as client, BagReader(tmp_path / "in") as reader:
+        BagPlayer(client.node, reader, topics=[T.IMAGE, T.PROMPT], clock=False, rate=10.0).play()
+    warnings = [r.getMessage() for r in caplog.records if "shared-memory segment" in r.getMessage()]
+    assert len(warnings) == 1 and warnings[0].startswith(f"{T.IMAGE}: a 230") and "100000-byte" in warnings[0]
+    assert str(profile) in warnings[0]

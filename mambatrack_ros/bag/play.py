@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 import time
@@ -25,6 +26,7 @@ from rosgraph_msgs.msg import Clock
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, message_class
+from mambatrack_ros.node.shm import segment_bytes
 from msg_adapters import make_clock
 
 log = logging.getLogger(__name__)
@@ -78,6 +80,8 @@ class BagPlayer:
         self.topics = chosen
         self.remap = dict(remap or {})
         self._stop = threading.Event()
+        self._segment_bytes = segment_bytes()
+        self._oversize_warned: set[str] = set()
         self._clock_period = 1.0 / clock_hz if clock else None
         self._clock_pub = node.create_publisher(Clock, "/clock", 10) if clock else None
         self._pubs = {t: node.create_publisher(message_class(reader.topics[t]), self.remap.get(t, t),
@@ -103,6 +107,15 @@ class BagPlayer:
             if not missing or time.monotonic() >= deadline or self._stop.is_set():
                 return missing
             time.sleep(0.05)
+
+    def _check_size(self, msg: BagMessage) -> None:
+        """One warning per topic whose messages do not fit the shared-memory segment (lost silently over UDP)."""
+        if len(msg.raw) > self._segment_bytes and msg.topic not in self._oversize_warned:
+            self._oversize_warned.add(msg.topic)
+            log.warning("%s: a %d-byte message is larger than the %d-byte Fast DDS shared-memory segment "
+                        "(FASTRTPS_DEFAULT_PROFILES_FILE=%s): it goes over UDP and may be lost without a word; raise "
+                        "<segment_size> in a copy of the profile above it, in every process", msg.topic, len(msg.raw),
+                        self._segment_bytes, os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "unset"))
 
     def _publish_clock(self, bag_ns: int) -> None:
         if self._clock_pub is not None:
@@ -133,6 +146,7 @@ class BagPlayer:
             stats.max_lag_ms = max(stats.max_lag_ms, (time.monotonic() - due) * 1e3)
             msg_ns = msg.stamp_ns
             self._publish_clock(msg_ns)
+            self._check_size(msg)
             self._pubs[msg.topic].publish(msg.raw)
             stats.published[msg.topic] += 1
             if on_publish is not None:

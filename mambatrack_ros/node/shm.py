@@ -12,9 +12,11 @@ import fcntl
 import os
 import re
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 SHM_DIR = Path("/dev/shm")
+DEFAULT_SEGMENT_BYTES = 512 * 1024  # Fast DDS's own, without a profile
 _LOCK_FILE = re.compile(r"^fastrtps_[0-9a-f]{16}_el$")
 
 
@@ -49,3 +51,18 @@ def clean_dead_segments(shm_dir: Path = SHM_DIR, min_age_s: float = 1.0) -> int:
         except OSError:  # another process cleaned it first, or it is not ours to remove
             continue
     return freed
+
+
+def segment_bytes(profile: str | None = None) -> int:
+    """The shared-memory segment size the Fast DDS profile (default: $FASTRTPS_DEFAULT_PROFILES_FILE) sets.
+
+    A sample larger than this goes over UDP instead, where it may be lost without a word at either end.
+    """
+    profile = profile if profile is not None else os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+    if not profile:
+        return DEFAULT_SEGMENT_BYTES
+    try:
+        sizes = [int(e.text) for e in ET.parse(profile).iter() if e.tag.endswith("segment_size") and e.text]
+    except (OSError, ET.ParseError, ValueError):
+        return DEFAULT_SEGMENT_BYTES
+    return max(sizes, default=DEFAULT_SEGMENT_BYTES)
