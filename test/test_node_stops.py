@@ -1,9 +1,9 @@
 """SIGINT / SIGTERM at any moment stop the node with rc 0, no traceback, at most one INFO line; bad command
 lines get one line and rc 2.
 
-Each run is a real node process (the committed tiny weights, small frames) stopped at one of three moments:
-while loading (before it is ready), idle (ready, no images), and tracking (frames flowing, detections
-coming back). Before the fix, stopping while tracking logged "publisher's context is invalid" and some
+Each run is a real node process (the committed tiny weights, small frames) stopped at one of four moments:
+while loading (before it is ready), idle (ready, no images), tracking (frames flowing, detections coming
+back), and the lifecycle node waiting unconfigured. Before the fix, stopping while tracking logged "publisher's context is invalid" and some
 runs ended with rc 1 from the executor.
 """
 from __future__ import annotations
@@ -20,13 +20,13 @@ from sensor_msgs.msg import Image, RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from msg_adapters import box_to_roi, make_header, rgb_to_image
-from ros_helpers import REPO, NodeProcess, RosClient, moving_square
+from ros_helpers import REPO, NodeProcess, RosClient, moving_square, wait_until
 
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 NODE_ARGS = ["-m", "mambatrack_ros.node", "--ros-args", "-p", "device:=cpu", "-p", "score_threshold:=0.0",
              "-p", "image_reliability:=reliable", "-p", "enhance_mode:=never"]
-# (moment, signal) for 20 runs: every moment with both signals
-RUNS = [(moment, sig) for moment, n in (("loading", 6), ("idle", 6), ("tracking", 8))
+# (moment, signal) for 22 runs: every moment with both signals; "managed": the lifecycle node, unconfigured
+RUNS = [(moment, sig) for moment, n in (("loading", 6), ("idle", 6), ("tracking", 8), ("managed", 2))
         for sig in (signal.SIGINT, signal.SIGTERM) for _ in range(n // 2)]
 
 
@@ -34,6 +34,7 @@ class Camera:
     """Publishes a ROI, then small frames at 30 Hz from a thread, until stopped."""
 
     def __init__(self, client: RosClient) -> None:
+        self.client = client
         self.image = client.publisher(Image, "image", RELIABLE)
         self.roi = client.publisher(RegionOfInterest, "init_roi", RELIABLE)
         self.detections = client.collect(Detection2DArray, "detections", RELIABLE, maxlen=100)
@@ -70,10 +71,14 @@ def test_signals_at_any_moment_stop_cleanly(tmp_path, camera):
     failures = []
     started = time.monotonic()
     for k, (moment, sig) in enumerate(RUNS):
-        proc = NodeProcess(NODE_ARGS, tmp_path / f"run{k}.log")
+        args = NODE_ARGS[:2] + ["--lifecycle"] + NODE_ARGS[2:] if moment == "managed" else NODE_ARGS
+        proc = NodeProcess(args, tmp_path / f"run{k}.log")
         try:
             if moment == "loading":
                 time.sleep(rng.uniform(0.2, 1.5))
+            elif moment == "managed":
+                wait_until(lambda: ("/mambatrack/get_state", ["lifecycle_msgs/srv/GetState"]) in
+                           camera.client.node.get_service_names_and_types(), 60, what="the lifecycle services")
             else:
                 proc.wait_for_log(r"mambatrack ready", timeout=120)
             if moment == "tracking":
