@@ -114,4 +114,4 @@ def test_bad_command_line_gets_one_line_and_rc_2(tmp_path, args, text):
     assert proc.stop() == 2
     lines = [line for line in proc.log_text().splitlines() if line.strip()]
     assert any(text in line for line in lines), lines
-    assert "Traceback" not in proc.log_text() and len(lines) <= 2, lines
+    assert "Traceback" not in proc.log_text() and len(lines) == 1, lines
