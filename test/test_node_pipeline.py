@@ -107,3 +107,12 @@ def test_pipeline_copies_headers_and_restarts_with_new_track_ids(checkpoint):
 
     with pytest.raises(ImageFormatError, match="encoding"):
         pipe.process(Image(height=2, width=2, encoding="32FC1", step=16, data=bytes(32)))
+
+
+def test_warm_up_leaves_the_pipeline_idle_with_its_prompt_and_roi(tmp_path):
+    config = TrackerConfig(checkpoint=random_checkpoint(tmp_path), device="cpu")
+    pipeline = TrackingPipeline(config, initial_box=(60.0, 100.0, 40.0, 40.0), prompt="yellow box")
+    pipeline.warm_up()
+    assert pipeline.state is TrackState.IDLE and pipeline.prompt == "yellow box" and pipeline.track_id == ""
+    out = pipeline.process(rgb_to_image(moving_square(0), make_header(1, "camera")))
+    assert out.started and out.track_id == "1" and out.result.box == (60.0, 100.0, 40.0, 40.0)

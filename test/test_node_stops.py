@@ -13,6 +13,7 @@ import re
 import signal
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -60,6 +61,14 @@ class Camera:
             self._thread.join(5)
 
 
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process has a handler for SIGTERM (SigCgt in /proc): the node's main has started."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
 @pytest.fixture(scope="module")
 def camera():
     with RosClient("stops_test") as client:
@@ -74,8 +83,9 @@ def test_signals_at_any_moment_stop_cleanly(tmp_path, camera):
         args = NODE_ARGS[:2] + ["--lifecycle"] + NODE_ARGS[2:] if moment == "managed" else NODE_ARGS
         proc = NodeProcess(args, tmp_path / f"run{k}.log")
         try:
-            if moment == "loading":
-                time.sleep(rng.uniform(0.2, 1.5))
+            if moment == "loading":  # from the moment our handler is in place (before it, Python is still starting)
+                wait_until(lambda: _catches_sigterm(proc.proc.pid), 60, interval=0.01, what="the signal handlers")
+                time.sleep(rng.uniform(0.0, 1.2))
             elif moment == "managed":
                 wait_until(lambda: ("/mambatrack/get_state", ["lifecycle_msgs/srv/GetState"]) in
                            camera.client.node.get_service_names_and_types(), 60, what="the lifecycle services")

@@ -16,8 +16,14 @@ SPIN_PERIOD_S = 0.1
 LINGER_S = 0.3  # after the shutdown transition: time for its service answer to leave before the node goes
 
 
+class Interrupted(BaseException):
+    """Raised by the signal handler while loading. Not KeyboardInterrupt: CPython remembers a
+    KeyboardInterrupt that passed through C-run code (torch's start-up runs some) and then ends the process
+    by SIGINT (exit code -2) however the exception was handled."""
+
+
 class StopSignal:
-    """SIGINT / SIGTERM: KeyboardInterrupt until ``defer()``, then only ``requested`` (checked by the loop)."""
+    """SIGINT / SIGTERM: ``Interrupted`` until ``defer()``, then only ``requested`` (checked by the loop)."""
 
     def __init__(self) -> None:
         self.requested = False
@@ -28,7 +34,8 @@ class StopSignal:
     def _handle(self, signum: int, frame: object) -> None:
         self.requested = True
         if not self._deferred:
-            raise KeyboardInterrupt
+            self._deferred = True  # once: a second signal must not interrupt the teardown
+            raise Interrupted
 
     def defer(self) -> None:
         self._deferred = True
@@ -80,7 +87,7 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
         node = MambaTrackNode(managed=managed)
         if not managed:
             node.start()
-    except KeyboardInterrupt:
+    except (Interrupted, KeyboardInterrupt):
         _teardown(node, None)
         return 0
     except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA requested but absent
@@ -109,8 +116,9 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
 
 def _teardown(node, executor) -> None:
     """Worker first, then executor, node and context: nothing publishes on a context that is gone."""
-    import rclpy
-
+    rclpy = sys.modules.get("rclpy")  # absent when a signal interrupted its import: nothing to shut down
+    if rclpy is None or not hasattr(rclpy, "try_shutdown"):
+        return
     if node is not None:
         node.close()
     if executor is not None:

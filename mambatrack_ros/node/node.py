@@ -134,6 +134,7 @@ class MambaTrackNode(LifecycleNode):
             settings = settings_from_values(self._parameter_values())
             pipeline = TrackingPipeline(settings.tracker, settings.initial_roi, settings.initial_prompt,
                                         settings.max_prompt_length)
+            pipeline.warm_up()
         except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA asked for but absent
             self._configure_error = err
             if self._managed:  # the plain node's caller reports it (one line, then exits)

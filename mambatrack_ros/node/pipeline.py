@@ -131,6 +131,20 @@ class TrackingPipeline:
         self._pending_box = None
         self.tracker.reset()
 
+    def warm_up(self) -> None:
+        """Track a blank frame once and go back to idle (prompt and pending ROI kept).
+
+        The first network call does one-off set-up (the compiled scan kernel is loaded, and built when its
+        cache is empty, on first use); done here, a node pays for it while loading, not on its first frame.
+        """
+        if self.tracker.state is not TrackState.IDLE:
+            return
+        size = 256
+        frame = np.zeros((size, size, 3), np.uint8)
+        self.tracker.initialize(frame, (size / 2 - 32, size / 2 - 32, 64.0, 64.0))
+        self.tracker.update(frame)
+        self.tracker.reset()
+
     def reconfigure(self, config: TrackerConfig) -> None:
         """Apply a new tracker configuration; raises (and changes nothing) when it cannot."""
         self.tracker.reconfigure(config)
