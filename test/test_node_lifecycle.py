@@ -47,7 +47,7 @@ class Manager:
         return self.client.call(SetParameters, "/mambatrack/set_parameters", request).results[0].successful
 
 
-def _frames(client: RosClient, camera, detections, seconds: float) -> tuple[set[int], list[Detection2DArray]]:
+def _frames(camera, detections, seconds: float) -> tuple[set[int], list[Detection2DArray]]:
     """Publish frames for ``seconds``; the stamps sent and the detections that came back for them."""
     sent: set[int] = set()
     end = time.monotonic() + seconds
@@ -94,18 +94,18 @@ def test_lifecycle_walk_with_detections_only_while_active(tmp_path):
         client.wait_for_subscribers(camera)
         client.wait_for_subscribers(roi)
         roi.publish(box_to_roi((60.0, 100.0, 40.0, 40.0)))
-        sent, got = _frames(client, camera, detections, 2.0)
+        _, got = _frames(camera, detections, 2.0)
         assert got and any(m.detections for m in got), "active: frames are tracked"
 
         assert manager.change(Transition.TRANSITION_DEACTIVATE)
         assert manager.state() == State.PRIMARY_STATE_INACTIVE
         wait_until(lambda: camera.get_subscription_count() == 0, 10, what="the image subscription gone")
-        sent, got = _frames(client, camera, detections, 1.5)
+        _, got = _frames(camera, detections, 1.5)
         assert not got, "inactive: no frame processed or published"
 
         assert manager.change(Transition.TRANSITION_ACTIVATE)  # the model was kept: activation is quick
         client.wait_for_subscribers(camera)
-        sent, got = _frames(client, camera, detections, 1.5)
+        _, got = _frames(camera, detections, 1.5)
         assert got, "active again: frames are processed"
         assert manager.change(Transition.TRANSITION_DEACTIVATE)
 

@@ -1,4 +1,5 @@
-"""The live ROS 2 node: the executor serves ROS traffic, one worker thread runs enhancer and tracker.
+"""The live ROS 2 node (plain or managed): the executor serves ROS traffic, one worker thread runs
+enhancer and tracker.
 
 The image callback only drops the message into a one-slot mailbox (newest wins, overwrites counted as
 drops), so the executor never waits for the network and the result always belongs to a recent frame.
@@ -17,9 +18,9 @@ from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.parameter import Parameter
 from rclpy.publisher import Publisher
 from rclpy.service import Service
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image, RegionOfInterest
 from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
