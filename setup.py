@@ -45,6 +45,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/params", glob("params/*.yaml") + glob("params/*.xml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools", "numpy", "opencv-python-headless", "rosbags", "torch"],
     extras_require={"tokenizer": ["tokenizers"], "test": ["pytest"], "nanotrack3": ["onnxruntime", "onnx", "pyyaml"]},
@@ -58,6 +59,7 @@ setup(
     entry_points={
         "console_scripts": [
             "mambatrack_node = mambatrack_ros.node.__main__:main",
+            "mambatrack_lifecycle_node = mambatrack_ros.node.__main__:lifecycle_main",
             "mambatrack-info = mambatrack_ros.entry:info",
             "mambatrack-replay = mambatrack_ros.entry:replay",
             "mambatrack-play = mambatrack_ros.bag.play:main",

@@ -1,11 +1,13 @@
 """The player drives the live node in another process over real DDS; the recorder captures its detections;
 the recorder command records what the player publishes."""
 import threading
+import time
 
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.bag import topics as T
@@ -99,3 +101,52 @@ def test_record_command_records_the_player(tmp_path):
         assert r.counts[T.IMAGE] == 3 and r.counts[T.PROMPT] == 1 and r.counts["/clock"] >= 3
         frames = [frame_of(r.decode(m)) for m in r.messages([T.IMAGE])]
     assert all(np.array_equal(f, moving_square(i)) for i, f in enumerate(frames))
+
+
+def test_recorder_started_first_gets_the_latched_roi(tmp_path):
+    """The node's init_roi subscription puts the topic on the graph before the player exists; the recorder
+    must still subscribe like the (latched) publisher, or it misses the ROI the player sends as it starts."""
+    _bag(tmp_path / "in", frames=1)
+    with RosClient("roi_reader") as node_side, RosClient("recorder") as rec:
+        node_side.collect(RegionOfInterest, T.ROI, 10)  # volatile, as the node's
+        recorder = BagRecorder(rec.node, tmp_path / "rec", [T.ROI])
+        wait_until(lambda: T.ROI in dict(rec.node.get_topic_names_and_types()), 15, what="the ROI topic on the graph")
+        time.sleep(1.0)  # several discovery periods of the recorder
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--topics", T.ROI,
+                              "--linger", "3"], tmp_path / "play.log")
+        with player:
+            player.proc.wait(60)
+        wait_until(lambda: recorder.counts.get(T.ROI) == 1, 10, what="the latched ROI recorded")
+        rec.executor.shutdown(timeout_sec=2.0)
+        recorder.close()
+    with BagReader(tmp_path / "rec") as r:
+        assert r.counts[T.ROI] == 1
+
+
+def test_player_loop_sends_the_clock_back_to_the_bag_start(tmp_path):
+    _bag(tmp_path / "in", frames=2)
+    with RosClient("loop_test") as client:
+        clock = client.collect(Clock, "/clock", maxlen=5000)
+        player = NodeProcess(["-m", "mambatrack_ros.bag.play", str(tmp_path / "in"), "--loop", "--rate", "4",
+                              "--lead", "0"], tmp_path / "play.log")
+        with player:
+            def went_back() -> bool:
+                ticks = [stamp_ns(m.clock) for m in clock.messages]
+                return any(b < a for a, b in zip(ticks, ticks[1:]))
+            wait_until(went_back, 30, what="/clock going back at the start of the second pass")
+            assert player.stop() == 0, player.log_text()
+    assert "in a loop" in player.log_text()
+
+
+def test_player_warns_once_per_topic_about_frames_larger_than_the_shm_segment(tmp_path, monkeypatch, caplog):
+    _bag(tmp_path / "in", frames=3)  # 320x240 rgb8: 230 kB a frame
+    profile = tmp_path / "small_shm.xml"
+    profile.write_text("<dds><profiles><transport_descriptors><transport_descriptor><transport_id>s</transport_id>"
+                       "<type>SHM</type><segment_size>100000</segment_size></transport_descriptor>"
+                       "</transport_descriptors></profiles></dds>")
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(profile))  # read by the player's check only
+    with RosClient("oversize_test") as client, BagReader(tmp_path / "in") as reader:
+        BagPlayer(client.node, reader, topics=[T.IMAGE, T.PROMPT], clock=False, rate=10.0).play()
+    warnings = [r.getMessage() for r in caplog.records if "shared-memory segment" in r.getMessage()]
+    assert len(warnings) == 1 and warnings[0].startswith(f"{T.IMAGE}: a 230") and "100000-byte" in warnings[0]
+    assert str(profile) in warnings[0]

@@ -291,6 +291,17 @@ def test_parameters_are_validated_and_applied_at_run_time(harness):
     assert harness.status(lambda s: s.values.get("enhancer") == "off").values["device"] == "cpu"
 
 
+def test_corrupt_checkpoint_at_run_time_is_rejected_and_the_old_model_keeps_tracking(harness, tmp_path):
+    track_id = detections_to_tracks(harness.tracking())[0].track_id
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"PK\x03\x04" + bytes(range(256)) * 20)  # a zip header, then garbage
+    ok, reason = harness.set_parameter("checkpoint", str(corrupt))
+    assert not ok and str(corrupt) in reason and "not a PyTorch checkpoint" in reason, reason
+    for _ in range(3):
+        (track,) = detections_to_tracks(harness.tracking())
+        assert track.track_id == track_id, "the same track goes on, on the old model"
+
+
 def test_diagnostics_report_state_rate_latency_drops_device(harness):
     harness.tracking()
     status = harness.status(lambda s: s.values.get("state") == "tracking" and s.values.get("latency_ms_mean"))
@@ -318,6 +329,38 @@ def test_use_sim_time_stamps_and_latency_follow_the_ros_clock(harness):
             except AssertionError:
                 assert time.monotonic() < deadline, "no diagnostics with sim-time latency"
         assert stamp_ns(harness.diagnostics.messages[-1].header) == sim_ns  # stamped with ROS time, not wall
+    finally:
+        assert harness.set_parameter("use_sim_time", False)[0]
+        harness.client.node.destroy_publisher(clock)
+
+
+def test_clock_going_back_resets_the_track_and_the_latencies(harness):
+    """A bag played with --loop under use_sim_time: /clock jumps back to the bag's start."""
+    clock = harness.client.publisher(Clock, "/clock", RELIABLE)
+    later, earlier = 3_000 * 10**9, 2_000 * 10**9
+    assert harness.set_parameter("use_sim_time", True)[0]
+    try:
+        harness.client.wait_for_subscribers(clock)
+        clock.publish(Clock(clock=make_header(later).stamp))
+        harness.roi_pub.publish(box_to_roi(ROI))
+        k = 0
+        deadline = time.monotonic() + 90
+        while not harness.result(harness.image(stamp=later - 50_000_000 + k)).detections:
+            assert time.monotonic() < deadline, "not tracking on sim time"
+            k += 1
+        mark = harness.proc.mark()
+        clock.publish(Clock(clock=make_header(earlier).stamp))
+        harness.proc.wait_for_log(r"ROS time jumped back 1000.000 s .*track reset", timeout=30, start=mark)
+        assert not harness.result(harness.image(stamp=earlier - 50_000_000)).detections, "idle after the jump"
+        k = 1
+        while True:  # the next windows hold only latencies of the new timeline: 50 ms, none negative
+            harness.result(harness.image(stamp=earlier - 50_000_000 + k))
+            try:
+                harness.status(lambda s: s.values.get("latency_ms_max") == "50", timeout=2)
+                break
+            except AssertionError:
+                assert time.monotonic() < deadline, "latency statistics not restarted"
+                k += 1
     finally:
         assert harness.set_parameter("use_sim_time", False)[0]
         harness.client.node.destroy_publisher(clock)
