@@ -72,7 +72,10 @@ def bench(preset: str, iters: int, threads: int) -> None:
             f"MLLE template {cfg.template_size}x{cfg.template_size} (once)": median_ms(
                 lambda: model.enhance(template), slow),
             f"MLLE search {cfg.search_size}x{cfg.search_size}": median_ms(lambda: model.enhance(search), slow),
-            "visual encoder (Vim, 320 tokens)": median_ms(lambda: model.backbone(norm(template), norm(search)), iters),
+            f"stem, search {cfg.search_size}x{cfg.search_size}": median_ms(lambda: model.backbone.stem(search), iters),
+            f"stem, template {cfg.template_size}x{cfg.template_size}": median_ms(
+                lambda: model.backbone.stem(template), iters),
+            "visual encoder (stems + Vim, 320 tokens)": median_ms(lambda: model.backbone(template, search), iters),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
             "head + decode": median_ms(head, iters),
             "forward (tracking, no enhancement)": median_ms(lambda: model(template, search, text), iters),
