@@ -15,7 +15,8 @@ from mambatrack_ros.training.image_metrics import psnr
 
 @pytest.fixture(scope="module")
 def tiny():
-    return load_checkpoint("tiny")
+    """The shipped enhancer weights, at full resolution (the reference the cheap path is measured against)."""
+    return with_mlle_scale(load_checkpoint("tiny"), 1)
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +36,7 @@ def test_scale_one_is_the_paper_formula_bit_for_bit(tiny):
     """I_en = I_lu + DR(I_lu, F_lu), I_lu = I * L + I, written out from the submodules."""
     img = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0)) * 0.3
     mlle = tiny.mlle
-    assert mlle.scale == 1  # a checkpoint stored before the field existed loads at full resolution
+    assert mlle.scale == 1
     with torch.no_grad():
         feat, illu = mlle.estimator(img)
         lit = img * illu + img

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -21,6 +22,7 @@ from pathlib import Path
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
@@ -197,7 +199,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (BagError, argparse.ArgumentTypeError) as err:
         print(f"mambatrack-play: error: {err}", file=sys.stderr)
         return 1
-    rclpy.init(args=full)
+    # SIGINT / SIGTERM end the loop as KeyboardInterrupt here; rclpy's own handler would shut the context down
+    # under a publish first (RCLError: publisher's context is invalid)
+    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     node = Node("mambatrack_play")
     try:
         player = BagPlayer(node, reader, rate=args.rate, topics=args.topics, remap=remap,
