@@ -94,6 +94,10 @@ class BagPlayer:
         self._stop.set()
 
     @property
+    def stopped(self) -> bool:
+        return self._stop.is_set()
+
+    @property
     def image_topics(self) -> list[str]:
         return [t for t in self.topics if self.reader.topics[t] in T.IMAGE_TYPES]
 
@@ -199,8 +203,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (BagError, argparse.ArgumentTypeError) as err:
         print(f"mambatrack-play: error: {err}", file=sys.stderr)
         return 1
-    # SIGINT / SIGTERM end the loop as KeyboardInterrupt here; rclpy's own handler would shut the context down
-    # under a publish first (RCLError: publisher's context is invalid)
+    # rclpy's own handler would shut the context down under a publish (RCLError: publisher's context is
+    # invalid): until the player exists a signal is a KeyboardInterrupt, then it only stops the player
     rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     node = Node("mambatrack_play")
@@ -208,6 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         player = BagPlayer(node, reader, rate=args.rate, topics=args.topics, remap=remap,
                            clock=not args.no_clock, clock_hz=args.clock_hz, best_effort_images=args.best_effort,
                            lead_s=args.lead)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: player.stop())
         if args.wait_subscribers > 0:
             missing = player.wait_for_subscribers(args.wait_subscribers, args.wait_topics)
             if missing:
@@ -215,15 +221,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"playing {args.bag} at rate {args.rate:g}{' in a loop' if args.loop else ''}: {reader.describe()}",
               flush=True)
         stats = player.play()
-        while args.loop:
+        while args.loop and not player.stopped:
             stats = player.play()
+        if player.stopped:
+            print("mambatrack-play: interrupted", file=sys.stderr)
+            return 0 if args.loop else 130  # a loop ends no other way
         time.sleep(max(args.linger, 0.0))
     except (BagError, ValueError) as err:
         print(f"mambatrack-play: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("mambatrack-play: interrupted", file=sys.stderr)
-        return 0 if args.loop else 130  # a loop ends no other way
+        return 0 if args.loop else 130
     finally:
         reader.close()
         node.destroy_node()
