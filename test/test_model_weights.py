@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from mambatrack_ros.model import CheckpointError, build_model, get_preset, load_checkpoint, save_checkpoint
+from mambatrack_ros.model.checkpoint import load_matching
 from mambatrack_ros.model.language import LanguageEncoder, load_mamba_lm_weights
 from mambatrack_ros.model.vim import build_encoder, load_vim_weights
 
@@ -159,3 +160,16 @@ def test_own_checkpoint_errors(tmp_path):
     torch.save(payload, foreign)
     with pytest.raises(CheckpointError, match=r"shape mismatch \[head\."):
         load_checkpoint(foreign)
+
+
+def test_warm_start_copies_what_fits_and_names_the_rest(tmp_path):
+    torch.manual_seed(0)
+    old = build_model(_small_tiny().replace(stem="patch", match="none", head_channels=32))
+    path = save_checkpoint(tmp_path / "old.pt", old)
+    new = build_model(_small_tiny())
+    unfilled = load_matching(new, path)
+    assert torch.equal(new.mlle.estimator.conv1.weight, old.mlle.estimator.conv1.weight)
+    assert torch.equal(new.language.cls_token, old.language.cls_token)
+    assert any(k.startswith("backbone.stem.features.") for k in unfilled)  # the new stem has no donor
+    assert any(k.startswith("head.") for k in unfilled)  # a wider head does not fit
+    assert not any(k.startswith(("mlle.", "language.", "cmm.")) for k in unfilled)

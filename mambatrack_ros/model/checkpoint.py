@@ -111,10 +111,8 @@ def load_matching(model: MambaTrack, name_or_path: str | Path) -> list[str]:
     state = _renamed(read_checkpoint(path))
     own = model.state_dict()
     fits = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    with torch.no_grad():
-        for key, value in fits.items():
-            own[key].copy_(value.to(own[key].dtype))
     unfilled = sorted(set(own) - set(fits))
+    load_into(model, fits, path, f"fitting tensors into the {model.config.preset} model", allow_missing=unfilled)
     unused = sorted(set(state) - set(fits))
     log.info("warm start from %s: %d tensors copied; %d of the model not in the file (e.g. %s); %d of the file "
              "not used (e.g. %s)", path, len(fits), len(unfilled), unfilled[:3], len(unused), unused[:3])

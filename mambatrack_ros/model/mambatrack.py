@@ -21,6 +21,7 @@ from .vim import VisionMambaEncoder, build_encoder
 
 log = logging.getLogger(__name__)
 
+
 class MambaTrack(nn.Module):
     """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in."""
 

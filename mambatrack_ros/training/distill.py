@@ -4,8 +4,8 @@ The teacher is the frozen, tracking-trained NanoTrack v3 backbone (``nanotrackv3
 **daylight** crop; the student is the model's own stem and sees the crop it trains on (darkened, maybe
 enhanced). The student's features (``distilled_module``: the backbone part of a NanoTrack stem, the patch
 projection of a patch stem) are pulled to the teacher's stride-16 features by cosine distance per position,
-so the student learns night features that agree with what the day tracker sees. No labels are needed, so any daylight pair takes part;
-pairs with no daylight original (generated night flights) are left out.
+so the student learns night features that agree with what the day tracker sees. No labels are needed, so any
+daylight pair takes part; pairs with no daylight original (generated night flights) are left out.
 """
 from __future__ import annotations
 
