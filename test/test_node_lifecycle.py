@@ -34,8 +34,19 @@ class Manager:
     def __init__(self, client: RosClient) -> None:
         self.client = client
 
-    def state(self) -> int:
-        return self.client.call(GetState, "/mambatrack/get_state", GetState.Request()).current_state.id
+    def state(self, timeout: float = 15.0) -> int:
+        return self.client.call(GetState, "/mambatrack/get_state", GetState.Request(),
+                                timeout=timeout).current_state.id
+
+    def first_state(self, attempts: int = 8) -> int:
+        """The state at first contact. Right after discovery a reply can be lost before the reply path is
+        matched (``wait_for_service`` sees only the request side), so the idempotent GetState is asked again."""
+        for _ in range(attempts - 1):
+            try:
+                return self.state(timeout=2.0)
+            except AssertionError:
+                continue
+        return self.state()
 
     def change(self, transition: int) -> bool:
         request = ChangeState.Request(transition=Transition(id=transition))
@@ -72,7 +83,7 @@ def test_lifecycle_walk_with_detections_only_while_active(tmp_path):
         camera = client.publisher(Image, "image", RELIABLE)
         roi = client.publisher(RegionOfInterest, "init_roi", RELIABLE)
         detections = client.collect(Detection2DArray, "detections", RELIABLE, maxlen=2000)
-        assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert manager.first_state() == State.PRIMARY_STATE_UNCONFIGURED
 
         assert not manager.change(Transition.TRANSITION_CONFIGURE)  # the checkpoint does not exist
         proc.wait_for_log(r"configure failed, still unconfigured: .*/nonexistent/model.pt", 10)
