@@ -57,7 +57,8 @@ def bench(preset: str, iters: int, threads: int) -> None:
     n_z = cfg.num_template_tokens
     with torch.inference_mode():
         text = model.encode_prompt("a white car driving on the road at night")
-        tokens = model.backbone(template, search)
+        feat_z = model.template_features(template)
+        tokens = model.backbone(feat_z, search)
         fused = model.cmm(tokens[:, n_z:], tokens[:, :n_z], text)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(1, -1, s, s).contiguous()
@@ -75,11 +76,11 @@ def bench(preset: str, iters: int, threads: int) -> None:
             f"stem, search {cfg.search_size}x{cfg.search_size}": median_ms(lambda: model.backbone.stem(search), iters),
             f"stem, template {cfg.template_size}x{cfg.template_size}": median_ms(
                 lambda: model.backbone.stem(template), iters),
-            "visual encoder (stems + Vim, 320 tokens)": median_ms(lambda: model.backbone(template, search), iters),
+            "visual encoder (search stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
             "head + decode": median_ms(head, iters),
-            "forward (tracking, no enhancement)": median_ms(lambda: model(template, search, text), iters),
-            "enhance(search) + forward": median_ms(lambda: model(template, model.enhance(search), text), slow),
+            "track (a frame: template features cached)": median_ms(lambda: model.track(feat_z, search, text), iters),
+            "enhance(search) + track": median_ms(lambda: model.track(feat_z, model.enhance(search), text), slow),
         }
     scan = "compiled CPU kernel" if fast_scan_available() else "REFERENCE (slow) scan"
     load = os.getloadavg()[0]
@@ -88,8 +89,8 @@ def bench(preset: str, iters: int, threads: int) -> None:
     print(f"{'':<42} {'wall ms':>9} {'cpu ms':>9}")
     for name, (wall, cpu) in rows.items():
         print(f"{name:<42} {wall:9.2f} {cpu:9.2f}")
-    fwd = rows["forward (tracking, no enhancement)"][0]
-    enh = rows["enhance(search) + forward"][0]
+    fwd = rows["track (a frame: template features cached)"][0]
+    enh = rows["enhance(search) + track"][0]
     print(f"{'frames/s (wall) without enhancement':<42} {1e3 / fwd:9.1f}")
     print(f"{'frames/s (wall) with MLLE on every search':<42} {1e3 / enh:9.1f}")
     print(f"{'RSS after build / peak':<42} {rss_built:6.0f} / {rss_mb():.0f} MB")

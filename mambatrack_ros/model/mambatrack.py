@@ -75,6 +75,12 @@ class MambaTrack(nn.Module):
         """MLLE on RGB crops (B, 3, H, W) in [0, 1], any size -> enhanced, clamped to [0, 1]."""
         return self.mlle(images).clamp(0.0, 1.0)
 
+    def template_features(self, template: Tensor) -> Tensor:
+        """The template's stem features (B, C, 8, 8) from the RGB crop (B, 3, 128, 128) in [0, 1]: the part of
+        the network that sees only the template, so a tracker runs it once per track, not every frame."""
+        _check_crop("template", template, self.config.template_size)
+        return self.backbone.stem(template)
+
     def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
         """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem normalises them);
         text_feat (B, C) or None.
@@ -82,13 +88,13 @@ class MambaTrack(nn.Module):
         Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
         pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
         """
+        return self.track(self.template_features(template), search, text_feat)
+
+    def track(self, template_feat: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
+        """``forward`` with the template's stem features (``template_features``) given instead of its crop."""
         cfg = self.config
-        expected = ((cfg.template_size, cfg.template_size), (cfg.search_size, cfg.search_size))
-        for name, img, size in (("template", template, expected[0]), ("search", search, expected[1])):
-            if img.dim() != 4 or img.shape[1] != 3 or tuple(img.shape[-2:]) != size:
-                raise ValueError(f"MambaTrack.forward: {name} has shape {tuple(img.shape)}, "
-                                 f"expected (B, 3, {size[0]}, {size[1]})")
-        tokens = self.backbone(template, search)
+        _check_crop("search", search, cfg.search_size)
+        tokens = self.backbone(template_feat, search)
         n_z = cfg.num_template_tokens
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
@@ -96,6 +102,11 @@ class MambaTrack(nn.Module):
         score, size, offset = self.head(feat)
         return {"score_map": score, "size_map": size, "offset_map": offset,
                 "pred_boxes": self.head.cal_bbox(score, size, offset)}
+
+
+def _check_crop(name: str, img: Tensor, size: int) -> None:
+    if img.dim() != 4 or img.shape[1] != 3 or tuple(img.shape[-2:]) != (size, size):
+        raise ValueError(f"MambaTrack.forward: {name} has shape {tuple(img.shape)}, expected (B, 3, {size}, {size})")
 
 
 def build_model(config: ModelConfig) -> MambaTrack:

@@ -25,6 +25,8 @@ log = logging.getLogger(__name__)
 class VisionMambaEncoder(nn.Module):
     """H_z, H_x = Vim([stem(z) + pos_z; stem(x) + pos_x (+ match(z, x))]); returns all Nz + Nx normed tokens.
 
+    ``stem(z)`` is passed in: the template does not change within a track, so a tracker computes it once.
+
     The stem (``stems.build_stem``) and the optional matching aid are built by ``build_model`` and passed in.
     """
 
@@ -56,9 +58,10 @@ class VisionMambaEncoder(nn.Module):
         nn.init.trunc_normal_(self.pos_embed_x, std=0.02)
         init_mamba_weights(self.layers, depth)
 
-    def forward(self, template: Tensor, search: Tensor) -> Tensor:
-        """RGB crops in [0, 1]; the stem normalises them as it needs."""
-        feat_z, feat_x = self.stem(template), self.stem(search)
+    def forward(self, feat_z: Tensor, search: Tensor) -> Tensor:
+        """``feat_z``: the template's stem features (``stem(template)``, computed once per track); ``search``:
+        the RGB crop in [0, 1] (the stem normalises it as it needs)."""
+        feat_x = self.stem(search)
         z = feat_z.flatten(2).transpose(1, 2) + self.pos_embed_z
         x = feat_x.flatten(2).transpose(1, 2) + self.pos_embed_x
         if self.match is not None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mambatrack_ros.model.onnx_parts import RUNTIMES, use_onnxruntime
 from mambatrack_ros.tracking.crops import Box, clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
 from mambatrack_ros.tracking.response import decode_response, hann2d
@@ -42,6 +43,9 @@ class TrackerConfig:
     """When set, the checkpoint must hold this preset (``load_checkpoint(expect_preset=...)``)."""
     device: str = "auto"
     """``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
+    runtime: str = "auto"
+    """What runs the stem and head on the CPU: ``auto`` (onnxruntime when installed, else torch), ``torch``
+    or ``onnxruntime`` (as auto, but a warning when it cannot). The Mamba layers always run in torch."""
     enhance_mode: str = "auto"
     """``auto`` (enhance when the search crop is darker than ``enhance_threshold``), ``always``, ``never``."""
     enhance_threshold: float = 0.25
@@ -60,12 +64,14 @@ class TrackerConfig:
     """Share of the predicted size change applied per frame, in (0, 1]; 1 = OSTrack (no damping)."""
 
     def __post_init__(self) -> None:
-        for name in ("checkpoint", "preset", "device", "enhance_mode"):
+        for name in ("checkpoint", "preset", "device", "runtime", "enhance_mode"):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f"TrackerConfig.{name} must be a string, got {getattr(self, name)!r}")
         if not self.checkpoint:
             raise ValueError("TrackerConfig.checkpoint must name a preset or a file, got ''")
         _check_device_name(self.device)
+        if self.runtime not in RUNTIMES:
+            raise ValueError(f"TrackerConfig.runtime must be one of {', '.join(RUNTIMES)}, got {self.runtime!r}")
         try:
             object.__setattr__(self, "enhance_mode", EnhanceMode(self.enhance_mode))
         except ValueError:
@@ -178,7 +184,9 @@ class Tracker:
         self._prompt = ""
         self._text_feat: torch.Tensor | None = None
         self._template_crop: np.ndarray | None = None
-        self._templates: dict[bool, torch.Tensor] = {}  # keyed by "enhanced"
+        self._template_image: torch.Tensor | None = None  # the plain template crop as the network takes it
+        self._templates: dict[bool, torch.Tensor] = {}  # its stem features, keyed by "enhanced"
+        self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
         self._box: Box | None = None
         self._confident_box: Box | None = None
         self._warned_non_finite = False
@@ -220,14 +228,13 @@ class Tracker:
             crop, _, pad_mask = sample_target(frame, box, cfg.template_factor, self._model.config.template_size)
             brightness = crop_brightness(crop, pad_mask)
             enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
-            plain = self._to_tensor(crop)
+            self._template_crop, self._template_image = crop, self._to_tensor(crop)
             cropped = time.perf_counter()
-            templates = {False: plain}
-            if cfg.enhance_mode is not EnhanceMode.NEVER:  # once here, so a dark frame later costs no more
-                templates[True] = self._model.enhance(plain)
-                self._sync()
+            self._templates = {}
+            for domain in (False, True) if cfg.enhance_mode is not EnhanceMode.NEVER else (False,):
+                self._template(domain)  # both here, once, so a dark frame later costs no more
+            self._sync()
             done = time.perf_counter()
-            self._template_crop, self._templates = crop, templates
             self._box = self._confident_box = box
             self._warned_non_finite = False
             self._monitor.start()
@@ -264,7 +271,7 @@ class Tracker:
             template = self._template(enhanced)
             self._sync()
             t2 = time.perf_counter()
-            out = self._model(template, search, self._text_feat)
+            out = self._model.track(template, search, self._text_feat)
             self._sync()
             t3 = time.perf_counter()
             score_map = out["score_map"]
@@ -295,7 +302,7 @@ class Tracker:
         """Back to ``idle``: template and boxes dropped; the prompt is kept for the next start."""
         with self._lock:
             self._monitor.stop()
-            self._template_crop = None
+            self._template_crop = self._template_image = None
             self._templates = {}
             self._box = self._confident_box = None
 
@@ -309,7 +316,8 @@ class Tracker:
         with self._lock:  # loading and moving stay outside inference mode: a model injected for training
             old = self._config  # must keep ordinary (trainable) parameters
             device = resolve_device(config.device)
-            if (config.checkpoint, config.preset) != (old.checkpoint, old.preset):
+            swapped = self._own_model and (config.runtime != old.runtime or device != self._device)
+            if swapped or (config.checkpoint, config.preset) != (old.checkpoint, old.preset):
                 model = self._load(config, device)
             elif device != self._device:
                 model = self._model.to(device)
@@ -324,8 +332,9 @@ class Tracker:
             with torch.inference_mode():
                 self._windows = {}
                 self._text_feat = self._encode(self._prompt)
-                if self._template_crop is not None:  # the enhanced one follows on demand
-                    self._templates = {False: self._to_tensor(self._template_crop)}
+                self._templates = {}  # the features follow on demand
+                if self._template_crop is not None:
+                    self._template_image = self._to_tensor(self._template_crop)
 
     # --- internals ----------------------------------------------------------------------------------------
 
@@ -339,7 +348,9 @@ class Tracker:
         from mambatrack_ros.model.checkpoint import load_checkpoint
 
         model = load_checkpoint(config.checkpoint, device=str(device), expect_preset=config.preset or None)
-        return model.to(device).eval()
+        model = model.to(device).eval()
+        use_onnxruntime(model, config.runtime)
+        return model
 
     def _set_prompt(self, prompt: str) -> None:
         if not isinstance(prompt, str):
@@ -357,9 +368,12 @@ class Tracker:
         return self._model.encode_prompt(prompt, self._device)
 
     def _template(self, enhanced: bool) -> torch.Tensor:
-        """The template in the same domain as the search crop: enhanced search, enhanced template."""
+        """The template's stem features in the same domain as the search crop: enhanced search, enhanced
+        template. Computed once per track and domain."""
         if enhanced not in self._templates:
-            self._templates[enhanced] = self._model.enhance(self._templates[False])
+            image = self._template_image
+            self._templates[enhanced] = self._model.template_features(
+                self._model.enhance(image) if enhanced else image)
         return self._templates[enhanced]
 
     def _to_tensor(self, crop: np.ndarray) -> torch.Tensor:

@@ -1,0 +1,96 @@
+"""The network's convolutional parts run by onnxruntime, for inference on the CPU.
+
+Why: at batch 1, eager PyTorch spends most of a small convolutional network's time between its ops, and
+onnxruntime runs the same graph 3-4 times faster (the NanoTrack v3 stem on a 256 crop: 5.7 against 21.5 ms
+on this loaded 2-core machine). Only the parts without a selective scan are exported: the visual stem and
+the head's three towers. The Mamba layers stay in torch with the compiled scan kernel.
+
+The graphs are exported from the weights just loaded, when the tracker loads its checkpoint (about 1-3 s),
+so nothing has to be kept in step with the ``.pt`` file. A part that fails to export stays in torch, with
+the reason logged.
+"""
+from __future__ import annotations
+
+import io
+import logging
+import time
+import warnings
+
+import torch
+from torch import Tensor, nn
+
+log = logging.getLogger(__name__)
+
+RUNTIMES = ("auto", "torch", "onnxruntime")
+"""``auto``: onnxruntime on the CPU when it is installed, else torch; ``onnxruntime`` warns when it cannot."""
+
+
+class OnnxPart(nn.Module):
+    """Stands in for a frozen module: same tensors in and out, run by an onnxruntime session."""
+
+    def __init__(self, session: object, name: str) -> None:
+        super().__init__()
+        self.session, self.name = session, name
+        self._input = session.get_inputs()[0].name
+
+    def forward(self, x: Tensor) -> Tensor:
+        (out,) = self.session.run(None, {self._input: x.detach().float().contiguous().numpy()})
+        return torch.from_numpy(out)
+
+    def extra_repr(self) -> str:
+        return f"{self.name}, onnxruntime"
+
+
+def export_part(module: nn.Module, example: Tensor, name: str, threads: int) -> OnnxPart:
+    """``module`` as an onnxruntime session; batch, height and width stay dynamic (one graph for template
+    and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE)."""
+    import onnxruntime as ort
+
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():  # the TorchScript exporter is deprecated; the new one needs onnxscript
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module.eval(), (example,), buffer, input_names=["x"], output_names=["y"],
+                          dynamic_axes={"x": {0: "batch", 2: "height", 3: "width"}}, dynamo=False)
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.log_severity_level = 3
+    session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+    return OnnxPart(session, name)
+
+
+def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
+    """Swap a CPU ``MambaTrack``'s stem and head towers for onnxruntime sessions, in place; the names swapped.
+
+    For inference only: the swapped model has no trainable stem or head. ``torch`` or a CUDA model swaps
+    nothing.
+    """
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    if runtime == "torch" or next(model.parameters()).device.type != "cpu":
+        return []
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError as exc:
+        (log.warning if runtime == "onnxruntime" else log.info)(
+            "onnxruntime is not installed (%s): the stem and head run in torch, slower on the CPU", exc)
+        return []
+    start = time.perf_counter()
+    cfg, threads = model.config, torch.get_num_threads()
+    feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
+    parts = {"backbone.stem": torch.zeros(1, 3, cfg.search_size, cfg.search_size),
+             "head.ctr": feat, "head.offset": feat, "head.size": feat}
+    swapped = []
+    for name, example in parts.items():
+        parent_name, _, attr = name.rpartition(".")
+        parent = model.get_submodule(parent_name)
+        try:
+            setattr(parent, attr, export_part(getattr(parent, attr), example, name, threads))
+        except Exception as exc:  # the exporter and onnxruntime raise many types; torch still runs the part
+            log.warning("%s stays in torch: its onnxruntime export failed (%s: %s)", name, type(exc).__name__, exc)
+        else:
+            swapped.append(name)
+    log.info("onnxruntime runs %s (%d threads; exported in %.1f s)", ", ".join(swapped) or "nothing", threads,
+             time.perf_counter() - start)
+    return swapped
