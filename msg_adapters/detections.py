@@ -18,10 +18,11 @@ from vision_msgs.msg import (
     Pose2D,
 )
 
+from mambatrack_ros.types import Box
+
 from .errors import MessageFieldError
 from .header import copy_header
 
-Box = tuple[float, float, float, float]
 _T = "vision_msgs/Detection2D"
 
 

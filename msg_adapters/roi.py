@@ -5,9 +5,10 @@ import math
 
 from sensor_msgs.msg import RegionOfInterest
 
+from mambatrack_ros.types import Box
+
 from .errors import MessageFieldError
 
-Box = tuple[float, float, float, float]
 _T = "sensor_msgs/RegionOfInterest"
 
 

@@ -13,10 +13,10 @@ import numpy as np
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagWriter
+from mambatrack_ros.types import Box
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image
 from msg_adapters.detections import make_detection
 
-Box = tuple[float, float, float, float]
 DEFAULT_START_NS = 1_750_000_000 * 1_000_000_000
 """Record time of the first frame: fixed, so the same input makes the same bag."""
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-Box = tuple[float, float, float, float]
+from mambatrack_ros.types import Box
+
 MISSING_PACKAGES = "NanoTrack v3 (nano3) needs the onnxruntime and onnx pip packages: pip install onnxruntime onnx"
 
 

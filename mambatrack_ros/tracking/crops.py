@@ -17,8 +17,7 @@ import math
 import cv2
 import numpy as np
 
-Box = tuple[float, float, float, float]
-"""``(x, y, w, h)``: top-left corner and size in pixels."""
+from mambatrack_ros.types import Box
 
 
 def validate_box(box: Box, name: str = "box") -> Box:

@@ -5,19 +5,10 @@ headlights within one flight, so it decides per crop from the crop's own brightn
 """
 from __future__ import annotations
 
-import enum
-
 import cv2
 import numpy as np
 
-
-class EnhanceMode(str, enum.Enum):
-    AUTO = "auto"
-    ALWAYS = "always"
-    NEVER = "never"
-
-    def __str__(self) -> str:
-        return self.value
+from mambatrack_ros.types import EnhanceMode
 
 
 def crop_brightness(crop: np.ndarray, pad_mask: np.ndarray | None = None) -> float:

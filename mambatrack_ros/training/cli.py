@@ -28,6 +28,7 @@ from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfi
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
 from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, stem_schedule
+from mambatrack_ros.types import ENHANCE_MODES
 
 log = logging.getLogger("mambatrack_ros.training")
 
@@ -86,7 +87,7 @@ def parser() -> argparse.ArgumentParser:
                      help="sequences to score OPE AUC on during training (synthetic cache or sequence folders)")
     trk.add_argument("--val-frames", type=int, default=0, help="score only the first N frames (0: all)")
     trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences (0: all)")
-    trk.add_argument("--val-enhance", default="never", choices=("auto", "always", "never"),
+    trk.add_argument("--val-enhance", default="never", choices=ENHANCE_MODES,
                      help="the tracker's enhance_mode during validation")
     sheet = sub.add_parser("sheet", help="enhancer contact sheet on unpaired low-light photos")
     sheet.add_argument("checkpoint")

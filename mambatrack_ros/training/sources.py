@@ -9,16 +9,16 @@ from __future__ import annotations
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol, Sequence as Seq
+from typing import Callable, Protocol
+from typing import Sequence as Seq
 
 import cv2
 import numpy as np
 
 from mambatrack_ros.datasets.sequences import Sequence
-
+from mambatrack_ros.types import Box
 
 GENERIC_PROMPT = "the target"
-Box = tuple[float, float, float, float]
 
 
 @dataclass(frozen=True)

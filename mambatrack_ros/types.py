@@ -1,0 +1,21 @@
+"""The words every part shares: a box and the enhancer's modes (stdlib only, so any module may import it)."""
+from __future__ import annotations
+
+import enum
+
+Box = tuple[float, float, float, float]
+"""``(x, y, w, h)``: top-left corner and size in pixels of the full source frame (OTB / UAV123 convention)."""
+
+
+class EnhanceMode(str, enum.Enum):
+    """When the low-light enhancer runs: ``auto`` (the search crop is dark), ``always`` or ``never``."""
+
+    AUTO = "auto"
+    ALWAYS = "always"
+    NEVER = "never"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+ENHANCE_MODES = tuple(m.value for m in EnhanceMode)
