@@ -36,7 +36,7 @@ def test_forward_rejects_wrong_crop_size(model):
 
 def test_cmm_without_language_is_language_of_ones():
     torch.manual_seed(0)
-    cmm = CrossModalMamba(dim=16, d_state=4)
+    cmm = CrossModalMamba(get_preset("paper").replace(embed_dim=16, cmm_d_state=4))
     h_x, h_z = torch.randn(2, 9, 16), torch.randn(2, 4, 16)
     out = cmm(h_x, h_z, None)
     torch.testing.assert_close(out, cmm(h_x, h_z, torch.ones(2, 16)))

@@ -16,12 +16,17 @@ import torch
 from torch import Tensor, nn
 
 from .mamba import RMSNorm, a_log_init, branch_layers, conv_and_scan, dt_rank_for
+from .presets import ModelConfig
 
 
 class CrossModalMamba(nn.Module):
-    def __init__(self, dim: int, d_state: int = 16, expand: int = 2, d_conv: int = 4) -> None:
+    """Fuses the visual tokens with the language feature; its sizes are the config's ``embed_dim``,
+    ``cmm_d_state``, ``cmm_expand`` and ``d_conv``."""
+
+    def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.d_inner = expand * dim
+        dim, d_state, d_conv = config.embed_dim, config.cmm_d_state, config.d_conv
+        self.d_inner = config.cmm_expand * dim
         self.d_conv = d_conv
         rank = dt_rank_for(dim)
         self.norm_v, self.norm_vl = RMSNorm(dim), RMSNorm(dim)

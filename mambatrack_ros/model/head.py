@@ -7,6 +7,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from .presets import ModelConfig
+
 
 def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
@@ -20,9 +22,13 @@ def _tower(cin: int, channels: int, cout: int) -> nn.Sequential:
 
 
 class CenterPredictor(nn.Module):
-    def __init__(self, inplanes: int, channels: int, feat_size: int) -> None:
+    """Score, offset and size maps from the search features; sizes from the config's ``embed_dim`` (input
+    channels), ``head_channels`` and ``feat_size``."""
+
+    def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.feat_size = feat_size
+        inplanes, channels = config.embed_dim, config.head_channels
+        self.feat_size = config.feat_size
         self.ctr = _tower(inplanes, channels, 1)
         self.offset = _tower(inplanes, channels, 2)
         self.size = _tower(inplanes, channels, 2)

@@ -23,7 +23,12 @@ log = logging.getLogger(__name__)
 
 
 class MambaTrack(nn.Module):
-    """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in."""
+    """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in.
+
+    Every part takes the `ModelConfig` and reads the sizes it needs (a part that is chosen, such as the
+    encoder's stem, is built by the builder and passed in as well), so a new size reaches its part without
+    changing a builder's call.
+    """
 
     def __init__(self, config: ModelConfig, mlle: MLLE, backbone: VisionMambaEncoder, language: LanguageEncoder,
                  cmm: CrossModalMamba, head: CenterPredictor) -> None:
@@ -100,10 +105,8 @@ class MambaTrack(nn.Module):
 
 def build_model(config: ModelConfig) -> MambaTrack:
     """The parts ``config`` names, freshly initialised (pretrained weights are loaded afterwards)."""
-    return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config),
-                      language=LanguageEncoder(config),
-                      cmm=CrossModalMamba(config.embed_dim, config.cmm_d_state, config.cmm_expand, config.d_conv),
-                      head=CenterPredictor(config.embed_dim, config.head_channels, config.feat_size))
+    return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config), language=LanguageEncoder(config),
+                      cmm=CrossModalMamba(config), head=CenterPredictor(config))
 
 
 def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:
