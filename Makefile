@@ -13,15 +13,9 @@ STAMPS := $(VENV)/.stamps
 PYTEST_ARGS ?=
 DEMO_ARGS ?=
 
-# DDS stays on this machine, with the shared-memory profile (1 MB camera frames otherwise go over UDP).
-# A random domain per make run, unless you set one (e.g. `make demo ROS_DOMAIN_ID=0` to watch it).
-ifeq ($(origin ROS_DOMAIN_ID),undefined)
-ROS_DOMAIN_ID := $(shell shuf -i 1-101 -n 1)
-endif
-export ROS_DOMAIN_ID
-export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
-export FASTRTPS_DEFAULT_PROFILES_FILE ?= $(CURDIR)/params/fastdds.xml
-export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+# The DDS environment (loopback only, a random domain unless ROS_DOMAIN_ID is set, Fast DDS with the
+# shared-memory profile) is set by mambatrack_ros/ros_env.py for the tests (test/conftest.py) and the demo;
+# `make demo ROS_DOMAIN_ID=0` still works, as make exports command-line variables to its recipes.
 
 # Only what changes the built types; editing the build tooling does not reinstall over a venv in use.
 VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \

@@ -23,7 +23,8 @@ from mambatrack_ros.runtime_threads import apply_threads, prepare_environment
 prepare_environment()  # before torch is imported, as mambatrack-replay does
 from mambatrack_ros.bag.convert import convert_folder  # noqa: E402
 from mambatrack_ros.bag.replay import STAGES, replay  # noqa: E402
-from mambatrack_ros.tracking import TrackerConfig  # noqa: E402
+from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig  # noqa: E402
+from mambatrack_ros.types import ENHANCE_MODES  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking"
 
@@ -33,7 +34,7 @@ def main() -> int:
     p.add_argument("--sequence", default="uav123_10fps_boat1")
     p.add_argument("--frames", type=int, default=80)
     p.add_argument("--threads", type=int, nargs="+", default=[0])
-    p.add_argument("--enhance-mode", default="auto", choices=("auto", "always", "never"))
+    p.add_argument("--enhance-mode", default=OPTIONS["enhance_mode"].default, choices=ENHANCE_MODES)
     p.add_argument("--storage", default="mcap", choices=("mcap", "sqlite3"))
     p.add_argument("--hog", action="store_true", help="also run each setting beside a CPU hog")
     p.add_argument("--no-images", action="store_true", help="as mambatrack-replay --no-images")

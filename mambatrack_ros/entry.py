@@ -22,5 +22,5 @@ def _command(module: str) -> Callable[[], int]:
 
 info = _command("mambatrack_ros.model.info")
 replay = _command("mambatrack_ros.bag.replay")
-demo = _command("mambatrack_ros.bag.demo")
+demo = _command("mambatrack_ros.demo.demo")
 evaluate = _command("mambatrack_ros.evaluation.cli")

@@ -7,15 +7,12 @@ Box = tuple[float, float, float, float]
 """``(x, y, w, h)``: top-left corner and size in pixels of the full source frame (OTB / UAV123 convention)."""
 
 
-class EnhanceMode(str, enum.Enum):
+class EnhanceMode(enum.StrEnum):
     """When the low-light enhancer runs: ``auto`` (the search crop is dark), ``always`` or ``never``."""
 
     AUTO = "auto"
     ALWAYS = "always"
     NEVER = "never"
-
-    def __str__(self) -> str:
-        return self.value
 
 
 ENHANCE_MODES = tuple(m.value for m in EnhanceMode)

@@ -1,6 +1,8 @@
 # Parameters of the mambatrack node (standard ROS 2 parameter file):
 #   mambatrack_node --ros-args --params-file params/mambatrack.yaml
 # Every value is validated at start and on `ros2 param set`; a bad value is rejected with the reason.
+# The names, defaults and accepted values are those of mambatrack_ros/tracking/options.py (the tracker's) and
+# mambatrack_ros/node/params.py (the node's own); test/test_options.py checks this file against them.
 mambatrack:
   ros__parameters:
     # Model
@@ -11,20 +13,25 @@ mambatrack:
     enhance_mode: auto          # auto | always | never
     enhance_threshold: 0.25     # mean crop brightness in [0, 1] below which `auto` enhances
     # Lost target: `lost_frames` consecutive frames under `score_threshold`
-    score_threshold: 0.3
-    lost_frames: 5
+    score_threshold: 0.3        # [0, 1]
+    lost_frames: 5              # >= 1
+    # Crops and box (sides as multiples of the target side)
+    template_factor: 2.0        # > 0
+    search_factor: 4.0          # > 0
+    lost_search_factor: 6.0     # > 0 and >= search_factor: the wider search while lost
+    min_box_size: 10.0          # > 0, smallest box side in pixels
     size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
     # Inputs
     image_reliability: best_effort   # best_effort (matches any camera) | reliable (lossless bag playback)
     subscribe_compressed: false      # also subscribe to image/compressed
     initial_roi: [0.0, 0.0, 0.0, 0.0]  # x, y, w, h in pixels to start on the first frame; all zero = none
     initial_prompt: ""               # prompt until one arrives on the `prompt` topic
-    max_prompt_length: 1000          # characters
+    max_prompt_length: 1000          # characters, >= 1
     # Outputs (debug and enhanced images are only computed while someone subscribes)
     publish_debug_image: true
     publish_enhanced_image: true
     enabled: true
-    diagnostics_period: 1.0     # seconds
+    diagnostics_period: 1.0     # seconds, > 0
     # CPU threads of the worker (torch intra-op, OpenCV); 0 = every CPU the node may use (1 when
     # OMP_WAIT_POLICY is not PASSIVE, which the node sets unless told otherwise). Only read at start.
-    threads: 0
+    threads: 0                  # >= 0

@@ -1,18 +1,16 @@
 """Test session set-up: DDS stays on loopback, on a domain of its own, with our Fast DDS profile."""
-import os
-import random
 from pathlib import Path
 
 import pytest
+
+from mambatrack_ros.ros_env import local_dds_environment
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
 # Set before any test imports rclpy, so every node of this run (and every child process) inherits them.
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
-os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+_warning = local_dds_environment(force_localhost=True)
+assert _warning is None, _warning
 
 
 @pytest.fixture(scope="session")

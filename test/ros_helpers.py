@@ -22,7 +22,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
-from mambatrack_ros.bag.child import LoggedChild
+from mambatrack_ros.demo.child import LoggedChild
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -27,17 +27,18 @@ import numpy as np
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, BagWriter
 from mambatrack_ros.bag.progress import Progress
-from mambatrack_ros.evaluation.metrics import OPEScores, ope_scores
-from mambatrack_ros.node.pipeline import InputError, TrackingPipeline
+from mambatrack_ros.evaluation.metrics import OPEScores, score
+from mambatrack_ros.pipeline import InputError, TrackingPipeline
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
-from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
+from mambatrack_ros.tracking.options import TrackerConfig, add_tracker_arguments, tracker_config_from
+from mambatrack_ros.tracking.state import TrackState
+from mambatrack_ros.types import Box
 from msg_adapters import ImageFormatError, MessageFieldError, message_stamp_ns, roi_to_box, string_text
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.detections import detection_to_track, detections_to_tracks
 
 log = logging.getLogger(__name__)
 
-Box = tuple[float, float, float, float]
 STAGES = ("read", "decode", "crop", "enhance", "network", "post", "outputs", "write")
 """Per-frame stages the summary times: bag read (all topics), image decode, the tracker's four, messages
 built from the result, bag write (the copied input topics and the outputs)."""
@@ -144,17 +145,6 @@ def _optional_topic(reader: BagReader, requested: str | None, default: str, msgt
         reader.require(requested, (msgtype,))
         return requested
     return default if reader.topics.get(default) == msgtype else None
-
-
-def score(boxes: dict[int, Box | None], groundtruth: dict[int, Box]) -> OPEScores | None:
-    """OPE scores over the frames that have ground truth; a frame without a box counts as a miss."""
-    stamps = [s for s in boxes if s in groundtruth]
-    if not stamps:
-        return None
-    nan = (np.nan,) * 4
-    pred = np.array([boxes[s] if boxes[s] is not None else nan for s in stamps], np.float64)
-    gt = np.array([groundtruth[s] for s in stamps], np.float64)
-    return ope_scores(pred, gt)
 
 
 def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerConfig, *,
@@ -353,21 +343,6 @@ def default_output(bag: Path) -> Path:
     return bag.parent / f"{stem}_replay"
 
 
-def add_tracker_args(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("tracker")
-    g.add_argument("--checkpoint", default=TrackerConfig.checkpoint, help="preset name or checkpoint file (default: %(default)s)")
-    g.add_argument("--device", default=TrackerConfig.device, help="auto, cpu, cuda or cuda:N")
-    g.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
-    g.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold)
-    g.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames)
-    add_threads_argument(g)
-
-
-def tracker_config_from(args: argparse.Namespace) -> TrackerConfig:
-    return TrackerConfig(checkpoint=args.checkpoint, device=args.device, enhance_mode=args.enhance_mode,
-                         score_threshold=args.score_threshold, lost_frames=args.lost_frames)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mambatrack-replay", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -388,7 +363,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--summary-json", type=Path, help="also write the summary as JSON here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    add_tracker_args(p)
+    tracker = p.add_argument_group("tracker")
+    add_tracker_arguments(tracker)
+    add_threads_argument(tracker)
     return p
 
 

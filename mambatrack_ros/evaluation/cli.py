@@ -32,8 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset-name", default="", help="name for tables and the attribute scheme "
                    "(UAVDark135, UAVDark70, DarkTrack2021, NAT2021, NAT2021-L); default: the folder's name")
     p.add_argument("--tracker", action="append", required=True, type=parse_tracker_spec, metavar="SPEC",
-                   help="mambatrack[:CKPT][,enhance=auto|always|never][,device=..][,name=..] | nano[:DIR] | "
-                        "nano3[:DIR] | mil | csrt | kcf | results:DIR[,name=..]  (repeat for several)")
+                   help="mambatrack[:CKPT][,OPTION=VALUE..][,language=on|off][,name=..] (OPTION: a tracker option, "
+                        "e.g. enhance=never, device=cpu, score_threshold=0.2) | nano[:DIR] | nano3[:DIR] | mil | "
+                        "csrt | kcf | results:DIR[,name=..]  (repeat for several)")
     p.add_argument("--protocol", choices=("plain", "darkened", "both"), default="plain",
                    help="darkened: frames darkened by datasets.darken with a fixed seed per sequence")
     p.add_argument("--darken-seed", type=int, default=0, help="base seed of the darkened-day protocol")

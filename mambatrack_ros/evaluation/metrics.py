@@ -25,6 +25,8 @@ from typing import Iterable, Literal, Sequence
 
 import numpy as np
 
+from mambatrack_ros.types import Box
+
 SUCCESS_THRESHOLDS = np.linspace(0.0, 1.0, 21)
 PRECISION_THRESHOLDS = np.arange(0, 51, dtype=float)
 NORM_PRECISION_THRESHOLDS = np.arange(0, 51, dtype=float) / 100.0
@@ -187,6 +189,18 @@ def ope_scores(pred: np.ndarray, gt: np.ndarray, force_first: bool = True,
         _curve(norm_center_error(p, g), valid, NORM_PRECISION_THRESHOLDS, False, True),
         num_frames=len(g),
     )
+
+
+def score(boxes: dict[int, Box | None], groundtruth: dict[int, Box]) -> OPEScores | None:
+    """OPE scores of boxes keyed by frame (a replay's or a live run's, by header stamp) over the frames that
+    have ground truth; a frame without a box counts as a miss. None when no frame has both."""
+    stamps = [s for s in boxes if s in groundtruth]
+    if not stamps:
+        return None
+    nan = (np.nan,) * 4
+    pred = np.array([boxes[s] if boxes[s] is not None else nan for s in stamps], np.float64)
+    gt = np.array([groundtruth[s] for s in stamps], np.float64)
+    return ope_scores(pred, gt)
 
 
 def aggregate(scores: Iterable[OPEScores], total: int | None = None) -> OPEScores:

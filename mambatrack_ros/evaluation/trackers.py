@@ -2,9 +2,10 @@
 
 Specs (``parse_tracker_spec``):
 
-* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,language=on|off][,device=auto|cpu|cuda][,name=LABEL]``
-  — ours; CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path;
-  ``language=off`` ignores the sequences' prompts (the no-language ablation).
+* ``mambatrack[:CHECKPOINT][,OPTION=VALUE...][,language=on|off][,name=LABEL]`` — ours; CHECKPOINT is a
+  preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path; OPTION is any tracker option of
+  ``tracking/options.py`` but the checkpoint (``device=cpu``, ``score_threshold=0.2``; ``enhance=`` is
+  short for ``enhance_mode=``); ``language=off`` ignores the sequences' prompts (the no-language ablation).
 * ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack v2 ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
 * ``nano3[:DIR]`` — NanoTrack v3 (``nanotrack3.NanoTrack3``, onnxruntime) with the ONNX pair and
@@ -23,18 +24,23 @@ import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
 
 from mambatrack_ros.evaluation.nanotrack3 import NanoTrack3, NanoTrackConfig, onnxruntime_version
+from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig
+from mambatrack_ros.types import Box
 
 log = logging.getLogger(__name__)
-Box = tuple[float, float, float, float]
 _OPENCV_KINDS = ("nano", "mil", "csrt", "kcf")
 _NANO_DIR_ENV = {"nano": ("NANOTRACK_DIR", "v2"), "nano3": ("NANOTRACK3_DIR", "v3")}
-_ENHANCE = ("auto", "always", "never")
+_SPEC_OPTIONS = {"enhance": "enhance_mode", **{name: name for name in OPTIONS if name != "checkpoint"}}
+"""Spec key -> tracker option; the checkpoint is the spec's target."""
+_SAME_BOXES = ("device", "preset")
+"""Options that change where a tracker runs or what is checked, not its boxes: left out of names and
+fingerprints."""
 _OPENCV_SEED = 20250101
 
 
@@ -50,10 +56,30 @@ class SequenceTracker(Protocol):
 class TrackerSpec:
     kind: str  # "mambatrack", "nano", "nano3", "mil", "csrt", "kcf", "results"
     target: str = ""  # checkpoint, ONNX folder or results folder
-    enhance: str = "auto"
-    device: str = "auto"
     label: str = ""
     language: bool = True
+    options: tuple[tuple[str, Any], ...] = ()
+    """Tracker options given in the spec (checked values), in spec order; the others keep their defaults."""
+
+    def option(self, name: str) -> Any:
+        """The value of tracker option ``name``: given in the spec, else its default."""
+        return dict(self.options).get(name, OPTIONS[name].default)
+
+    @property
+    def enhance(self) -> str:
+        return str(self.option("enhance_mode"))
+
+    @property
+    def device(self) -> str:
+        return self.option("device")
+
+    def tracker_config(self) -> TrackerConfig:
+        """Our tracker's configuration: the target's weights, the spec's options."""
+        return TrackerConfig(checkpoint=self.checkpoint, **dict(self.options))
+
+    @property
+    def checkpoint(self) -> str:
+        return self.target or OPTIONS["checkpoint"].default
 
     @property
     def name(self) -> str:
@@ -61,8 +87,9 @@ class TrackerSpec:
         if self.label:
             return self.label
         if self.kind == "mambatrack":
-            ckpt = Path(self.target or "tiny").stem
-            return (f"MambaTrack-{ckpt}" + ("" if self.enhance == "auto" else f"-enh_{self.enhance}")
+            tuned = "".join(f"-{key}_{value}" for key, value in self.tuned().items() if key != "enhance")
+            return (f"MambaTrack-{Path(self.checkpoint).stem}"
+                    + ("" if self.enhance == "auto" else f"-enh_{self.enhance}") + tuned
                     + ("" if self.language else "-nolang"))
         if self.kind == "results":
             return Path(self.target).name
@@ -73,10 +100,18 @@ class TrackerSpec:
         """False for result files of other trackers: those are only scored."""
         return self.kind != "results"
 
+    def tuned(self) -> dict[str, str]:
+        """What changes the boxes: the enhance mode, then every other option set away from its default."""
+        tuned = {"enhance": self.enhance}
+        for name, value in self.options:
+            if name not in ("enhance_mode", *_SAME_BOXES) and value != OPTIONS[name].default:
+                tuned[name] = str(value)
+        return tuned
+
 
 def parse_tracker_spec(text: str) -> TrackerSpec:
     """``kind[:target][,key=value...]``; a ValueError names the bad part and lists what is accepted."""
-    head, *options = [p.strip() for p in text.split(",")]
+    head, *items = [p.strip() for p in text.split(",")]
     kind, _, target = head.partition(":")
     kind = kind.lower()
     if kind in ("ours", "mamba"):
@@ -84,23 +119,27 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
     if kind not in ("mambatrack", "results", "nano3", *_OPENCV_KINDS):
         raise ValueError(f"tracker spec {text!r}: unknown tracker {kind!r}; expected mambatrack[:CKPT], "
                          "nano[:DIR], nano3[:DIR], mil, csrt, kcf or results:DIR")
-    values = {"enhance": "auto", "device": "auto", "name": "", "language": "on"}
-    for opt in options:
-        key, sep, value = opt.partition("=")
-        if not sep or key not in values:
-            raise ValueError(f"tracker spec {text!r}: bad option {opt!r}; expected enhance=, language=, "
-                             "device= or name=")
-        values[key] = value
-    if values["enhance"] not in _ENHANCE:
-        raise ValueError(f"tracker spec {text!r}: enhance must be one of {_ENHANCE}, got {values['enhance']!r}")
+    values = {"name": "", "language": "on"}
+    options: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if sep and key in _SPEC_OPTIONS:
+            try:
+                options[_SPEC_OPTIONS[key]] = OPTIONS[_SPEC_OPTIONS[key]].parse(value, key)
+            except ValueError as err:
+                raise ValueError(f"tracker spec {text!r}: {err}") from None
+        elif sep and key in values:
+            values[key] = value
+        else:
+            raise ValueError(f"tracker spec {text!r}: bad option {item!r}; expected name=, language= or a "
+                             f"tracker option ({'=, '.join(_SPEC_OPTIONS)}=)")
     if values["language"] not in ("on", "off"):
         raise ValueError(f"tracker spec {text!r}: language must be on or off, got {values['language']!r}")
     if kind == "results" and not target:
         raise ValueError(f"tracker spec {text!r}: results needs a folder, e.g. results:runs/SiamAPN")
     if kind in _NANO_DIR_ENV and not target:
         target = os.environ.get(_NANO_DIR_ENV[kind][0], "")
-    return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"],
-                       values["language"] == "on")
+    return TrackerSpec(kind, target, values["name"], values["language"] == "on", tuple(options.items()))
 
 
 def nanotrack_files(folder: str | Path, kind: str = "nano") -> tuple[Path, Path]:
@@ -190,10 +229,9 @@ class MambaTrackRunner:
     """Our tracker; the network is loaded once per process and reused across sequences."""
 
     def __init__(self, spec: TrackerSpec) -> None:
-        from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig  # torch only where it is needed
+        from mambatrack_ros.tracking.tracker import Tracker  # torch only where it is needed
 
-        self._tracker = Tracker(TrackerConfig(checkpoint=spec.target or "tiny", device=spec.device,
-                                              enhance_mode=spec.enhance))
+        self._tracker = Tracker(spec.tracker_config())
         self._language = spec.language
 
     def initialize(self, frame: np.ndarray, box: Box, prompt: str = "") -> None:
@@ -222,11 +260,11 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
     Stored next to the results, so resuming with other weights under the same name is refused instead of
     silently mixing old and new results.
     """
-    out = {"kind": spec.kind, "enhance": spec.enhance, "language": str(spec.language)}
+    out = {"kind": spec.kind, **spec.tuned(), "language": str(spec.language)}
     if spec.kind == "mambatrack":
         from mambatrack_ros.model.checkpoint import resolve_checkpoint
 
-        path = resolve_checkpoint(spec.target or "tiny")
+        path = resolve_checkpoint(spec.checkpoint)
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()

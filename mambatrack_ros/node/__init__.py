@@ -1,1 +1,1 @@
-"""The rclpy node (``mambatrack_node``) and the per-frame pipeline it shares with the bag replay."""
+"""The rclpy node (``mambatrack_node``, ``mambatrack_lifecycle_node``): parameters, topics, worker thread."""

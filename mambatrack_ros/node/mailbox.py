@@ -15,7 +15,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-Box = tuple[float, float, float, float]
+from mambatrack_ros.types import Box
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,8 @@ class Work:
     prompt: str | None
     roi: Box | None
     frame: Any | None
-    """Whatever the producer posted (the node posts ``(image_msg, received_ns)``)."""
+    """Whatever the producer posted: the node posts ``(raw CDR bytes, the msg_adapters.cdr reader that views
+    them, time.perf_counter() at arrival)``, so only frames the worker takes are ever read."""
 
 
 class Mailbox:

@@ -14,7 +14,7 @@ import traceback
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -28,8 +28,7 @@ from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.node.logging_bridge import route_to_ros, unroute
 from mambatrack_ros.node.mailbox import Mailbox, Work
-from mambatrack_ros.node.params import PARAMETERS, NodeSettings, settings_from_values
-from mambatrack_ros.node.pipeline import InputError, TrackingPipeline, check_box, check_prompt
+from mambatrack_ros.node.params import PARAMETERS, NodeSettings, descriptor, settings_from_values
 from mambatrack_ros.node.qos import (
     COMMAND_QOS,
     DETECTIONS_QOS,
@@ -39,12 +38,12 @@ from mambatrack_ros.node.qos import (
     image_qos,
 )
 from mambatrack_ros.node.stats import NodeStats
+from mambatrack_ros.pipeline import InputError, TrackingPipeline, check_box, check_prompt
 from mambatrack_ros.runtime_threads import apply_threads
 from mambatrack_ros.tracking.tracker import TrackState
 from msg_adapters import ImageFormatError, MessageFieldError, answer, requested_flag, roi_to_box, string_text
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.diagnostics import make_diagnostics
-
 
 ERROR_HOLD_S = 5.0  # a worker error keeps /diagnostics at ERROR this long, so a monitor cannot miss it
 
@@ -96,8 +95,8 @@ class MambaTrackNode(LifecycleNode):
         super().__init__("mambatrack", enable_communication_interface=managed, **kwargs)
         self._managed = managed
         self._routes = route_to_ros(self.get_logger())
-        for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, dynamic_typing=True))
+        for name, opt in PARAMETERS.items():
+            self.declare_parameter(name, opt.default, descriptor(opt))
         self._settings: NodeSettings | None = None
         self._pipeline: TrackingPipeline | None = None
         self._configure_error: Exception | None = None

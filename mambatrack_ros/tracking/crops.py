@@ -26,10 +26,12 @@ def validate_box(box: Box, name: str = "box") -> Box:
         values = tuple(float(v) for v in box)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be four numbers (x, y, w, h), got {box!r}") from exc
-    if len(values) != 4 or not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{name} must be four finite numbers (x, y, w, h), got {box!r}")
+    if len(values) != 4:
+        raise ValueError(f"{name} needs 4 values (x, y, w, h), got {len(values)}")
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{name} {values} has a non-finite value")
     if values[2] <= 0 or values[3] <= 0:
-        raise ValueError(f"{name} must have a positive width and height, got w={values[2]}, h={values[3]}")
+        raise ValueError(f"{name} {values} needs width and height > 0")
     return values  # type: ignore[return-value]
 
 

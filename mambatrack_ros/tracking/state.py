@@ -4,7 +4,7 @@ from __future__ import annotations
 import enum
 
 
-class TrackState(str, enum.Enum):
+class TrackState(enum.StrEnum):
     """What the tracker is doing; a ``str`` so it prints, logs and compares as ``"tracking"`` etc."""
 
     IDLE = "idle"
@@ -14,9 +14,6 @@ class TrackState(str, enum.Enum):
     idle = "idle"
     tracking = "tracking"
     lost = "lost"
-
-    def __str__(self) -> str:
-        return self.value
 
 
 class LostMonitor:

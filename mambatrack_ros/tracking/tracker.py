@@ -13,116 +13,26 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 import torch
 
-from mambatrack_ros.tracking.crops import Box, clip_box, damp_size, map_box_back, sample_target, validate_box
-from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
+from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
+from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
+from mambatrack_ros.types import Box, EnhanceMode
 
 __all__ = ["TrackerConfig", "TrackResult", "TrackState", "Tracker", "resolve_device", "validate_frame"]
 
 log = logging.getLogger(__name__)
 
 
-@dataclasses.dataclass(frozen=True)
-class TrackerConfig:
-    """Everything that tunes the tracker; validated on construction (a ValueError names the field).
-
-    Strings rather than None for "unset", so every field maps onto a ROS parameter.
-    """
-
-    checkpoint: str = "tiny"
-    """A preset name (resolves to the committed ``mambatrack_ros/weights/<name>.pt``) or a file path."""
-    preset: str = ""
-    """When set, the checkpoint must hold this preset (``load_checkpoint(expect_preset=...)``)."""
-    device: str = "auto"
-    """``auto`` (CUDA when available, else CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
-    enhance_mode: str = "auto"
-    """``auto`` (enhance when the search crop is darker than ``enhance_threshold``), ``always``, ``never``."""
-    enhance_threshold: float = 0.25
-    """Mean RGB brightness of the crop, in [0, 1], below which ``auto`` runs the enhancer (0.25 = 64/255)."""
-    score_threshold: float = 0.3
-    """Confidence below which a frame counts as a miss."""
-    lost_frames: int = 5
-    """Consecutive misses after which the state is ``lost``."""
-    template_factor: float = 2.0
-    search_factor: float = 4.0
-    lost_search_factor: float = 6.0
-    """Search factor while lost, around the last confident box, with no cosine window."""
-    min_box_size: float = 10.0
-    """Smallest box side in pixels after clipping (OSTrack's clip margin)."""
-    size_rate: float = 1.0
-    """Share of the predicted size change applied per frame, in (0, 1]; 1 = OSTrack (no damping)."""
-
-    def __post_init__(self) -> None:
-        for name in ("checkpoint", "preset", "device", "enhance_mode"):
-            if not isinstance(getattr(self, name), str):
-                raise ValueError(f"TrackerConfig.{name} must be a string, got {getattr(self, name)!r}")
-        if not self.checkpoint:
-            raise ValueError("TrackerConfig.checkpoint must name a preset or a file, got ''")
-        _check_device_name(self.device)
-        try:
-            object.__setattr__(self, "enhance_mode", EnhanceMode(self.enhance_mode))
-        except ValueError:
-            choices = ", ".join(m.value for m in EnhanceMode)
-            raise ValueError(f"TrackerConfig.enhance_mode must be one of {choices}, got {self.enhance_mode!r}")
-        _check_number(self, "enhance_threshold", 0.0, 1.0)
-        _check_number(self, "score_threshold", 0.0, 1.0)
-        _check_number(self, "size_rate", 0.0, 1.0, low_inclusive=False)
-        if isinstance(self.lost_frames, bool) or not isinstance(self.lost_frames, int) or self.lost_frames < 1:
-            raise ValueError(f"TrackerConfig.lost_frames must be an integer >= 1, got {self.lost_frames!r}")
-        for name in ("template_factor", "search_factor", "lost_search_factor", "min_box_size"):
-            _check_number(self, name, 0.0, math.inf, low_inclusive=False)
-        if self.lost_search_factor < self.search_factor:
-            raise ValueError(
-                f"TrackerConfig.lost_search_factor ({self.lost_search_factor}) must be at least "
-                f"search_factor ({self.search_factor}): the search widens while lost"
-            )
-
-    @classmethod
-    def from_dict(cls, values: Mapping[str, Any]) -> TrackerConfig:
-        """Build from a mapping (e.g. ROS parameters); an unknown key is a ValueError naming it."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ValueError(f"unknown TrackerConfig field(s) {unknown}; known: {sorted(known)}")
-        return cls(**values)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: (str(v) if isinstance(v, EnhanceMode) else v)
-                for f, v in ((f, getattr(self, f.name)) for f in dataclasses.fields(self))}
-
-    def replace(self, **changes: Any) -> TrackerConfig:
-        """A copy with ``changes`` applied and validated again."""
-        return dataclasses.replace(self, **changes)
-
-
-def _check_number(config: TrackerConfig, name: str, low: float, high: float, low_inclusive: bool = True) -> None:
-    value = getattr(config, name)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ValueError(f"TrackerConfig.{name} must be a number, got {value!r}")
-    above = value >= low if low_inclusive else value > low
-    if not (above and value <= high and math.isfinite(value)):
-        bound = "[" if low_inclusive else "("
-        raise ValueError(f"TrackerConfig.{name} must be in {bound}{low}, {high}], got {value!r}")
-
-
-def _check_device_name(device: str) -> None:
-    if device in ("auto", "cpu", "cuda"):
-        return
-    if device.startswith("cuda:") and device[5:].isdigit():
-        return
-    raise ValueError(f"TrackerConfig.device must be auto, cpu, cuda or cuda:N, got {device!r}")
-
-
 def resolve_device(device: str) -> torch.device:
     """``auto`` picks CUDA when present; an explicit CUDA request without CUDA is an error, not a fallback."""
-    _check_device_name(device)
+    OPTIONS["device"].check(device, "TrackerConfig.device")
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():

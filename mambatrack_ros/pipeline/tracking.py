@@ -7,7 +7,6 @@ when asked, the enhanced crop and the debug picture with the same header.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -15,56 +14,16 @@ import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
 from vision_msgs.msg import Detection2DArray
 
-from mambatrack_ros.node.overlay import draw_overlay
-from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
+from mambatrack_ros.pipeline.inputs import DEFAULT_MAX_PROMPT_CHARS, check_box, check_prompt, fit_box
+from mambatrack_ros.pipeline.overlay import draw_overlay
+from mambatrack_ros.tracking.options import TrackerConfig
+from mambatrack_ros.tracking.tracker import Tracker, TrackResult, TrackState
+from mambatrack_ros.types import Box
 from msg_adapters import frame_of, header_of, rgb_to_image, stamp_ns
 from msg_adapters.cdr import CompressedImageView, ImageView
 from msg_adapters.detections import make_detections
 
 log = logging.getLogger(__name__)
-
-Box = tuple[float, float, float, float]
-DEFAULT_MAX_PROMPT_CHARS = 1000
-
-
-class InputError(ValueError):
-    """A prompt or ROI that is refused; the text says which input and why, and the track goes on unchanged."""
-
-
-def check_prompt(text: str, max_chars: int = DEFAULT_MAX_PROMPT_CHARS) -> str:
-    """The prompt, stripped; empty, over-long or non-printable prompts are refused rather than guessed at."""
-    if not isinstance(text, str):
-        raise InputError(f"prompt must be a string, got {type(text).__name__}")
-    stripped = " ".join(text.split())
-    if not stripped:
-        raise InputError(f"prompt is empty ({len(text)} characters of whitespace); keeping the current prompt")
-    if len(stripped) > max_chars:
-        raise InputError(f"prompt has {len(stripped)} characters, more than max_prompt_length={max_chars}; "
-                         "keeping the current prompt")
-    if not stripped.isprintable():
-        raise InputError("prompt contains control characters; keeping the current prompt")
-    return stripped
-
-
-def check_box(box: Box, what: str = "ROI") -> Box:
-    """A finite box with positive size (x, y, w, h); its position is checked against the next frame."""
-    values = tuple(float(v) for v in box)
-    if len(values) != 4:
-        raise InputError(f"{what} needs 4 values (x, y, w, h), got {len(values)}")
-    if not all(math.isfinite(v) for v in values):
-        raise InputError(f"{what} {values} has a non-finite value")
-    if values[2] <= 0 or values[3] <= 0:
-        raise InputError(f"{what} {values} needs width and height > 0")
-    return values  # type: ignore[return-value]
-
-
-def fit_box(box: Box, width: int, height: int) -> Box | None:
-    """The part of ``box`` inside a width x height frame, or None when they do not overlap."""
-    x, y, w, h = box
-    x0, y0, x1, y1 = max(x, 0.0), max(y, 0.0), min(x + w, float(width)), min(y + h, float(height))
-    if x1 - x0 < 1.0 or y1 - y0 < 1.0:
-        return None
-    return (x0, y0, x1 - x0, y1 - y0)
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import random
 import shutil
 import sys
 import threading
@@ -30,48 +28,19 @@ import numpy as np
 
 from mambatrack_ros import __version__
 from mambatrack_ros.bag import topics as T
-from mambatrack_ros.bag.child import LoggedChild
-from mambatrack_ros.bag.contact_sheet import SheetFrame, contact_sheet, save_png, write_video
 from mambatrack_ros.bag.convert import convert_synthetic
 from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.bag.progress import Progress
-from mambatrack_ros.bag.replay import score
+from mambatrack_ros.demo.child import LoggedChild
+from mambatrack_ros.demo.contact_sheet import SheetFrame, contact_sheet, save_png, write_video
+from mambatrack_ros.evaluation.metrics import score
 from mambatrack_ros.model.checkpoint import resolve_checkpoint
+from mambatrack_ros.ros_env import local_dds_environment
 from mambatrack_ros.runtime_threads import add_threads_argument
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
-from mambatrack_ros.tracking.tracker import TrackerConfig
+from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig, add_tracker_arguments, tracker_config_from
 
-PACKAGE_ROOT = Path(__file__).resolve().parents[2]
 STAMP_FILE = "demo_bag.json"
-
-
-def installed_file(relative: str) -> Path | None:
-    """A file the package installs to share/mambatrack_ros (a colcon install), else the source tree's copy."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        share = Path(get_package_share_directory("mambatrack_ros")) / relative
-        if share.is_file():
-            return share
-    except (ImportError, LookupError, OSError):  # no ament index, AMENT_PREFIX_PATH unset, not installed
-        pass
-    source = PACKAGE_ROOT / relative
-    return source if source.is_file() else None
-
-
-def ros_environment() -> None:
-    """Keep DDS on this machine, on a domain of its own, with our shared-memory profile (unless set)."""
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-    if "FASTRTPS_DEFAULT_PROFILES_FILE" in os.environ:
-        return
-    profile = installed_file("params/fastdds.xml")
-    if profile is None:
-        print("mambatrack-demo: warning: params/fastdds.xml found neither in share/mambatrack_ros nor in the "
-              "source tree; camera frames over 512 KiB go over UDP (set FASTRTPS_DEFAULT_PROFILES_FILE)",
-              file=sys.stderr)
-    else:
-        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
 
 
 def demo_bag(folder: Path, config: NightFlightConfig, seed: int) -> tuple[Path, bool]:
@@ -98,6 +67,12 @@ def demo_checkpoint(name: str) -> str:
         raise BagError(f"checkpoint {name!r} not found at {path}: the demo runs the committed weights "
                        "(mambatrack_ros/weights/tiny.pt) or a file given with --checkpoint")
     return name
+
+
+def node_parameters(tracker: TrackerConfig) -> dict[str, str]:
+    """The node's ``-p name:=value`` for the checkpoint and every tracker option that is not the default."""
+    return {name: str(value) for name, value in tracker.to_dict().items()
+            if name == "checkpoint" or value != OPTIONS[name].default}
 
 
 class NodeChild(LoggedChild):
@@ -284,10 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: real time)")
-    p.add_argument("--checkpoint", default=TrackerConfig.checkpoint)
-    p.add_argument("--device", default=TrackerConfig.device)
-    p.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
-    add_threads_argument(p)  # the node's threads parameter
+    tracker = p.add_argument_group("tracker (the node's parameters)")
+    add_tracker_arguments(tracker)
+    add_threads_argument(tracker)
     p.add_argument("--video", action="store_true", help="also write annotated.mp4")
     p.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for the node to start")
     p.add_argument("--drain-timeout", type=float, default=30.0,
@@ -298,7 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     t0 = time.monotonic()
-    ros_environment()
+    warning = local_dds_environment()
+    if warning:
+        print(f"mambatrack-demo: warning: {warning}", file=sys.stderr)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -306,12 +282,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                                    target=args.target)
         bag, reused = demo_bag(out / f"night_flight_seed{args.seed}", config, args.seed)
         print(f"{'reusing' if reused else 'generated'} the demo bag {bag}", flush=True)
-        checkpoint = demo_checkpoint(args.checkpoint)
+        tracker = tracker_config_from(args)
+        checkpoint = demo_checkpoint(tracker.checkpoint)
         out_bag = out / "output_bag"
         if out_bag.exists():
             shutil.rmtree(out_bag)
-        node = NodeChild(out / "node.log", {"checkpoint": checkpoint, "device": args.device,
-                                            "enhance_mode": args.enhance_mode, "image_reliability": "reliable",
+        node = NodeChild(out / "node.log", {**node_parameters(tracker), "image_reliability": "reliable",
                                             "use_sim_time": "true", "threads": str(args.threads)})
         try:
             published, play_s = run_live(bag, out_bag, args.rate, node, args.ready_timeout, args.drain_timeout)

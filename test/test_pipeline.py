@@ -6,7 +6,7 @@ import pytest
 from sensor_msgs.msg import Image
 
 from mambatrack_ros.node.mailbox import Mailbox
-from mambatrack_ros.node.pipeline import InputError, TrackingPipeline, check_box, check_prompt, fit_box
+from mambatrack_ros.pipeline import InputError, TrackingPipeline, check_box, check_prompt, fit_box
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
 from msg_adapters import ImageFormatError, image_to_rgb, make_header, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 
 from mambatrack_ros.evaluation.metrics import iou
+from mambatrack_ros.types import Box
 
-Box = tuple[float, float, float, float]
 GT_COLOUR = (60, 230, 60)  # RGB
 PRED_COLOUR = (255, 60, 200)
 TEXT_COLOUR = (235, 235, 235)

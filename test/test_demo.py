@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from mambatrack_ros.bag import topics as T
-from mambatrack_ros.bag.contact_sheet import SheetFrame, box_iou, contact_sheet, write_video
-from mambatrack_ros.bag.demo import STAMP_FILE, demo_bag, demo_checkpoint, summary_lines
+from mambatrack_ros.demo.contact_sheet import SheetFrame, box_iou, contact_sheet, write_video
+from mambatrack_ros.demo.demo import STAMP_FILE, demo_bag, demo_checkpoint, summary_lines
 from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig
 
@@ -62,7 +62,7 @@ def test_a_missing_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_demo_finds_the_dds_profile_in_an_install_else_the_source_tree(tmp_path, monkeypatch):
-    from mambatrack_ros.bag.demo import PACKAGE_ROOT, installed_file
+    from mambatrack_ros.ros_env import PACKAGE_ROOT, installed_file
 
     monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
     assert installed_file("params/fastdds.xml") == PACKAGE_ROOT / "params" / "fastdds.xml"

@@ -4,7 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-Box = tuple[float, float, float, float]
+from mambatrack_ros.types import Box
+
 _COLOURS = {"tracking": (40, 220, 40), "lost": (230, 40, 40), "idle": (200, 200, 200)}  # RGB
 
 
