@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import random
 import statistics
 import sys
 import tempfile
@@ -24,11 +23,11 @@ import threading
 import time
 from pathlib import Path
 
+from mambatrack_ros.ros_env import local_dds_environment
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))  # the DDS helpers the tests use
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
+local_dds_environment()  # as the tests: loopback, a domain of its own, the shared-memory profile
 from hog import cpu_hog  # noqa: E402
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment  # noqa: E402
 
