@@ -25,7 +25,7 @@ KERNEL_SRC      := $(wildcard mambatrack_ros/model/csrc/*.cpp)
 .PHONY: help test demo venv vision_msgs shm-clean clean distclean
 
 help:
-	@echo "make test         set up .venv if needed, then run the test suite (PYTEST_ARGS=... to narrow it)"
+	@echo "make test         set up .venv if needed, lint (ruff), then run the test suite (PYTEST_ARGS=... to narrow it)"
 	@echo "make demo         set up .venv if needed, then run the embedded demo (DEMO_ARGS=... passes options)"
 	@echo "make venv         only the set-up: .venv, vision_msgs, package (compiles the scan kernel)"
 	@echo "make vision_msgs  build vision_msgs into .venv unless it already imports"
@@ -33,7 +33,9 @@ help:
 	@echo "make clean        remove build/ and the set-up stamps (keeps .venv)"
 	@echo "make distclean    clean, and delete .venv"
 
+# Lint first (ruff, rules in pyproject.toml: the ament_flake8 / ament_pep257 checks), then the tests.
 test: venv
+	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest $(PYTEST_ARGS)
 
 demo: venv

@@ -26,7 +26,8 @@ KERNEL_FLAGS = ["-O3", "-fno-math-errno", "-fopenmp"]  # at::parallel_for is Ope
 
 def scan_kernels() -> list:
     """The portable kernel everywhere, plus an AVX2+FMA one on x86-64; selective_scan.py loads the one the
-    CPU can run, so a package built on one x86 machine still runs on another without AVX2."""
+    CPU can run, so a package built on one x86 machine still runs on another without AVX2.
+    """
     variants = {"_scan_generic": []}
     if platform.machine().lower() in ("x86_64", "amd64"):
         variants["_scan_avx2"] = ["-mavx2", "-mfma"]

@@ -25,7 +25,8 @@ from mambatrack_ros.model.mambatrack import MambaTrack, with_mlle_scale
 def profiled_blocks(mlle: nn.Module) -> list[tuple[str, nn.Module]]:
     """The whole MLLE (""), the estimator and its convs, the restorer's stages (each encoder / decoder
     level's convs and IFSSM), and the IFA / SS2D / FFN of each IFSSM block. Containers never run forward,
-    so they get no row."""
+    so they get no row.
+    """
     out = []
     for name, module in mlle.named_modules():
         parts = name.split(".") if name else []

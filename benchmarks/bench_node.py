@@ -1,6 +1,7 @@
 """End-to-end node latency against the bare tracker call on the same frames.
 
-    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--size 640x480] [--threads N] [--hog]
+    .venv/bin/python benchmarks/bench_node.py [--presets tiny paper] [--frames 40] [--size 640x480] \
+        [--threads N] [--hog]
 
 For each preset, per frame: ``Tracker.update`` timed in this process, then the same frame through the node
 in its own process over DDS (reliable, one frame in flight, so nothing is dropped), timed from the image
@@ -29,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))  # the DDS helpers the tests use
 local_dds_environment()  # as the tests: loopback, a domain of its own, the shared-memory profile
 from hog import cpu_hog  # noqa: E402
+
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment  # noqa: E402
 
 prepare_environment()  # as the node does: this process's idle OpenMP threads must not spin beside it
@@ -36,13 +38,13 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint  # noqa: E402
 from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
 
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig  # noqa: E402
 from msg_adapters import box_to_roi, make_header, rgb_to_image, stamp_ns  # noqa: E402
 from msg_adapters.diagnostics import read_diagnostics  # noqa: E402
-from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint  # noqa: E402
 
 SEQUENCE = REPO.parent / "shared" / "data" / "tracking" / "uav123_10fps_boat1"
 

@@ -18,6 +18,7 @@ import tempfile
 from pathlib import Path
 
 from hog import cpu_hog
+
 from mambatrack_ros.runtime_threads import apply_threads, prepare_environment
 
 prepare_environment()  # before torch is imported, as mambatrack-replay does

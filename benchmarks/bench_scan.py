@@ -80,7 +80,8 @@ def bench_shape(s: Shape, rounds: int, fast_per_round: int) -> None:
     args = make_inputs(s)
     with torch.no_grad():
         err = (selective_scan_ref(*args) - fast(*args)).abs().max().item()
-    times: dict[str, list[float]] = {k: [] for k in ("ref_inf", "fast_inf", "ref_fwd", "ref_bwd", "fast_fwd", "fast_bwd")}
+    kinds = ("ref_inf", "fast_inf", "ref_fwd", "ref_bwd", "fast_fwd", "fast_bwd")
+    times: dict[str, list[float]] = {k: [] for k in kinds}
     for _ in range(rounds):
         with torch.no_grad():
             times["ref_inf"].append(timed(lambda: selective_scan_ref(*args)))

@@ -28,11 +28,11 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from mambatrack_ros.evaluation.trackers import build_tracker, check_available, parse_tracker_spec
-from mambatrack_ros.model.checkpoint import load_checkpoint
-from mambatrack_ros.model.mambatrack import build_model, with_mlle_scale
-from mambatrack_ros.model.presets import get_preset
-from mambatrack_ros.tracking import Tracker, TrackerConfig
+from mambatrack_ros.evaluation.trackers import build_tracker, check_available, parse_tracker_spec  # noqa: E402
+from mambatrack_ros.model.checkpoint import load_checkpoint  # noqa: E402
+from mambatrack_ros.model.mambatrack import build_model, with_mlle_scale  # noqa: E402
+from mambatrack_ros.model.presets import get_preset  # noqa: E402
+from mambatrack_ros.tracking import Tracker, TrackerConfig  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking"
 WEIGHTS = Path(__file__).resolve().parents[1] / "mambatrack_ros" / "weights"

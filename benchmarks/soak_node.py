@@ -32,13 +32,13 @@ local_dds_environment()  # as the tests: loopback, a domain of its own, the shar
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from ros_helpers import NodeProcess, RosClient, moving_square  # noqa: E402
 from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
 
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns  # noqa: E402
 from msg_adapters.diagnostics import read_diagnostics  # noqa: E402
-from ros_helpers import NodeProcess, RosClient, moving_square  # noqa: E402
 
 PROMPTS = ("yellow box", "bright square", "the target")
 BEST_EFFORT = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)

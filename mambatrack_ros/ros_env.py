@@ -32,7 +32,8 @@ def installed_file(relative: str) -> Path | None:
 def local_dds_environment(force_localhost: bool = False) -> str | None:
     """Set the DDS environment variables that are unset (the discovery range always with ``force_localhost``)
     before rclpy is imported, for this process and its children; returns a warning when the profile is
-    found neither installed nor in the source tree, else None."""
+    found neither installed nor in the source tree, else None.
+    """
     if force_localhost or "ROS_AUTOMATIC_DISCOVERY_RANGE" not in os.environ:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))

@@ -22,7 +22,8 @@ WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
 
 def default_threads() -> int:
     """Every CPU this process may run on (its affinity, not the machine's count) when idle OpenMP threads
-    sleep (OMP_WAIT_POLICY=PASSIVE), else 1: spinning threads collapse beside a busy core."""
+    sleep (OMP_WAIT_POLICY=PASSIVE), else 1: spinning threads collapse beside a busy core.
+    """
     if os.environ.get(WAIT_POLICY_ENV, "").strip().upper() == "PASSIVE":
         return len(os.sched_getaffinity(0))
     return 1

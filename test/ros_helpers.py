@@ -8,13 +8,12 @@ with SIGINT. Nothing here mocks ROS: every message crosses the real middleware.
 from __future__ import annotations
 
 import re
-import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
@@ -23,6 +22,9 @@ from rclpy.qos import QoSProfile
 from rclpy.signals import SignalHandlerOptions
 
 from mambatrack_ros.demo.child import LoggedChild
+
+if TYPE_CHECKING:
+    import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -64,7 +64,8 @@ def test_compressed_images(tmp_path):
 def test_missing_image_topic_lists_what_the_bag_has(tmp_path):
     with BagWriter(tmp_path / "p") as w:
         w.write(T.PROMPT, 1, make_string("x"))
-    with BagReader(tmp_path / "p") as r, pytest.raises(BagError, match=r"no image topic.*/prompt \(std_msgs/msg/String, 1"):
+    with BagReader(tmp_path / "p") as r, pytest.raises(BagError,
+                                                       match=r"no image topic.*/prompt \(std_msgs/msg/String, 1"):
         choose_image_topic(r)
     with BagReader(tmp_path / "p") as r, pytest.raises(BagError, match=r"no topic /cam.*it has: /prompt"):
         choose_image_topic(r, "/cam")

@@ -6,6 +6,7 @@ import time
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message
+from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import RegionOfInterest
 from vision_msgs.msg import Detection2DArray
@@ -17,7 +18,6 @@ from mambatrack_ros.bag.record import BagRecorder
 from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from msg_adapters import frame_of, stamp_ns
 from msg_adapters.detections import detections_to_tracks
-from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
 
 ROI = (60.0, 100.0, 40.0, 40.0)
 

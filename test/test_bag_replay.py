@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
+from ros_helpers import random_checkpoint
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.convert import convert_folder
@@ -18,7 +19,6 @@ from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_se
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
-from ros_helpers import random_checkpoint
 
 FLIGHT = generate_sequence(NightFlightConfig(width=192, height=112, num_frames=4, occlusion=False), seed=4)
 

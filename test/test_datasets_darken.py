@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 
-from mambatrack_ros.datasets.darken import (
-    DarkenConfig, SequenceDarkener, apply_params, darken, sample_params)
+from mambatrack_ros.datasets.darken import DarkenConfig, SequenceDarkener, apply_params, darken, sample_params
 
 
 @pytest.fixture

@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from mambatrack_ros.datasets.sequences import (
-    DARK_ATTRIBUTES, NAT_ATTRIBUTES, LayoutError, detect_layout, load_dataset, load_sequence, read_boxes)
+    DARK_ATTRIBUTES,
+    NAT_ATTRIBUTES,
+    LayoutError,
+    detect_layout,
+    load_dataset,
+    load_sequence,
+    read_boxes,
+)
 
 BOXES = [[1, 2, 3, 4], [2, 3, 3, 4], [3.5, 4, 3, 4]]
 

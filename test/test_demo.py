@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from mambatrack_ros.bag import topics as T
+from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.demo.contact_sheet import SheetFrame, box_iou, contact_sheet, write_video
 from mambatrack_ros.demo.demo import STAMP_FILE, demo_bag, demo_checkpoint, summary_lines
-from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig
 
 TINY = NightFlightConfig(width=96, height=64, num_frames=3, fps=10.0)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from test_training import moving_box_clip, optimise, small_model
 
 from mambatrack_ros.model.stems import load_nanotrack_stem
 from mambatrack_ros.training.distill import StemDistillation
@@ -10,7 +11,6 @@ from mambatrack_ros.training.runtime import TrainConfig, param_groups
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.sources import ClipSource
 from mambatrack_ros.training.tracker_stage import TrackerObjective, stem_schedule
-from test_training import moving_box_clip, optimise, small_model
 
 
 @pytest.fixture(scope="module")

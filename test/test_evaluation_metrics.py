@@ -3,8 +3,16 @@ import numpy as np
 import pytest
 
 from mambatrack_ros.evaluation.metrics import (
-    SUCCESS_THRESHOLDS, aggregate, center_error, iou, norm_center_error, norm_precision_curve,
-    ope_scores, precision_curve, success_curve)
+    SUCCESS_THRESHOLDS,
+    aggregate,
+    center_error,
+    iou,
+    norm_center_error,
+    norm_precision_curve,
+    ope_scores,
+    precision_curve,
+    success_curve,
+)
 
 GT = np.array([[10.0, 20.0, 40.0, 20.0]] * 10)
 

@@ -8,7 +8,12 @@ import pytest
 from mambatrack_ros.datasets.sequences import DARK_ATTRIBUTES, Sequence
 from mambatrack_ros.evaluation.metrics import ope_scores
 from mambatrack_ros.evaluation.report import (
-    attribute_names, attribute_scores, evaluate_folder, markdown_report, write_report)
+    attribute_names,
+    attribute_scores,
+    evaluate_folder,
+    markdown_report,
+    write_report,
+)
 
 GT = np.array([[10.0, 10.0, 20.0, 20.0]] * 4)
 

@@ -22,8 +22,15 @@ PROFILE = Path(__file__).resolve().parents[1] / "params" / "fastdds.xml"
 def expected_message():
     """Every field kind of the type set to a distinct non-default value, so a dropped field shows."""
     from geometry_msgs.msg import PoseWithCovariance
-    from vision_msgs.msg import (BoundingBox2D, Detection2D, Detection2DArray, ObjectHypothesis,
-                                 ObjectHypothesisWithPose, Point2D, Pose2D)
+    from vision_msgs.msg import (
+        BoundingBox2D,
+        Detection2D,
+        Detection2DArray,
+        ObjectHypothesis,
+        ObjectHypothesisWithPose,
+        Point2D,
+        Pose2D,
+    )
 
     msg = Detection2DArray()
     msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_123, 456_789_012

@@ -9,7 +9,6 @@ import time
 import xml.etree.ElementTree as ET
 
 import pytest
-
 from ros_helpers import REPO, RosClient, wait_until
 
 LAUNCH_FILE = REPO / "launch" / "mambatrack.launch.py"

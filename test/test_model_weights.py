@@ -55,7 +55,8 @@ def test_mamba_lm_shape_mismatch_is_named(tmp_path):
     state = _mamba_130m_state(1, "backbone.embedding.weight")
     path = tmp_path / "lm.bin"
     torch.save(state, path)
-    with pytest.raises(CheckpointError, match=r"backbone\.embedding\.weight: file \(50280, 768\) vs model \(50277, 768\)"):
+    with pytest.raises(CheckpointError,
+                       match=r"backbone\.embedding\.weight: file \(50280, 768\) vs model \(50277, 768\)"):
         load_mamba_lm_weights(LanguageEncoder(config), path)
 
 

@@ -15,6 +15,7 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from ros_helpers import REPO, NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CompressedImage, Image, RegionOfInterest
 from std_msgs.msg import String
@@ -25,7 +26,6 @@ from mambatrack_ros.runtime_threads import default_threads
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
 from msg_adapters.diagnostics import read_diagnostics
-from ros_helpers import REPO, NodeProcess, RosClient, moving_square, random_checkpoint, wait_until
 
 H, W = 240, 320
 PROMPT = "yellow box"
@@ -323,7 +323,7 @@ def test_use_sim_time_stamps_and_latency_follow_the_ros_clock(harness):
             clock.publish(Clock(clock=make_header(sim_ns).stamp))
             harness.result(harness.image(stamp=sim_ns - 100_000_000))
             try:
-                status = harness.status(lambda s: s.values.get("latency_ms_max") == "100"
+                harness.status(lambda s: s.values.get("latency_ms_max") == "100"
                                         and s.values.get("latency_ms_mean") == "100", timeout=2)  # all 100
                 break
             except AssertionError:

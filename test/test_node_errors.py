@@ -14,13 +14,13 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from ros_helpers import RosClient, moving_square, random_checkpoint
 from sensor_msgs.msg import Image, RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.node.node import MambaTrackNode
 from msg_adapters import box_to_roi, make_header, rgb_to_image, stamp_ns
 from msg_adapters.diagnostics import read_diagnostics
-from ros_helpers import RosClient, moving_square, random_checkpoint
 
 
 def test_worker_exception_is_reported_and_the_node_keeps_serving(tmp_path, capfd):

@@ -18,11 +18,11 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_helpers import NodeProcess, RosClient, moving_square, wait_until
 from sensor_msgs.msg import Image, RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from msg_adapters import box_to_roi, make_header, rgb_to_image, stamp_ns
-from ros_helpers import NodeProcess, RosClient, moving_square, wait_until
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 ENTRY_POINT = Path(sys.executable).parent / "mambatrack_lifecycle_node"

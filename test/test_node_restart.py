@@ -6,13 +6,13 @@ import os
 import signal
 from pathlib import Path
 
+from ros_helpers import NodeProcess, RosClient, moving_square, wait_until
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from mambatrack_ros.node.shm import SHM_DIR
 from msg_adapters import stamp_ns
-from ros_helpers import NodeProcess, RosClient, moving_square, wait_until
 
 NODE = ["-m", "mambatrack_ros.node", "--ros-args", "-r", "image:=/camera/image", "-r", "detections:=/detections",
         "-r", "prompt:=/prompt", "-r", "init_roi:=/init_roi", "-p", "device:=cpu", "-p", "enhance_mode:=never",

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import pytest
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint
 from sensor_msgs.msg import Image
 from vision_msgs.msg import Detection2DArray
 
 from msg_adapters import make_header, rgb_to_image
-from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint
 
 TOOLS = ("ninja", "c++", "g++", "cc", "gcc")
 READY_S = 30.0  # generous for a loaded 2-core machine; an in-node kernel build alone took 20-40 s

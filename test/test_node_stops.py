@@ -3,8 +3,8 @@ lines get one line and rc 2.
 
 Each run is a real node process (the committed tiny weights, small frames) stopped at one of four moments:
 while loading (before it is ready), idle (ready, no images), tracking (frames flowing, detections coming
-back), and the lifecycle node waiting unconfigured. Before the fix, stopping while tracking logged "publisher's context is invalid" and some
-runs ended with rc 1 from the executor.
+back), and the lifecycle node waiting unconfigured. Before the fix, stopping while tracking logged
+"publisher's context is invalid" and some runs ended with rc 1 from the executor.
 """
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ from pathlib import Path
 
 import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_helpers import REPO, NodeProcess, RosClient, moving_square, wait_until
 from sensor_msgs.msg import Image, RegionOfInterest
 from vision_msgs.msg import Detection2DArray
 
 from msg_adapters import box_to_roi, make_header, rgb_to_image
-from ros_helpers import REPO, NodeProcess, RosClient, moving_square, wait_until
 
 RELIABLE = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
 NODE_ARGS = ["-m", "mambatrack_ros.node", "--ros-args", "-p", "device:=cpu", "-p", "score_threshold:=0.0",
@@ -114,7 +114,8 @@ def test_signals_at_any_moment_stop_cleanly(tmp_path, camera):
 
 
 @pytest.mark.parametrize("args,text", [
-    (["--ros-args", "--params-file", "/nonexistent/mambatrack.yaml"], "params file /nonexistent/mambatrack.yaml not found"),
+    (["--ros-args", "--params-file", "/nonexistent/mambatrack.yaml"],
+     "params file /nonexistent/mambatrack.yaml not found"),
     (["--no-such-option"], "unrecognized arguments: --no-such-option"),
     (["--ros-args", "--no-such-ros-option"], "unknown or invalid ROS arguments"),
 ])

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ros_helpers import moving_square, random_checkpoint
 from sensor_msgs.msg import Image
 
 from mambatrack_ros.node.mailbox import Mailbox
@@ -10,7 +11,6 @@ from mambatrack_ros.pipeline import InputError, TrackingPipeline, check_box, che
 from mambatrack_ros.tracking.tracker import TrackerConfig, TrackState
 from msg_adapters import ImageFormatError, image_to_rgb, make_header, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
-from ros_helpers import moving_square, random_checkpoint
 
 H, W = 240, 320
 

@@ -2,8 +2,7 @@
 import numpy as np
 import pytest
 
-from mambatrack_ros.synthetic.night_flight import (
-    NightFlightConfig, NightFlightScene, generate_pair, generate_sequence)
+from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene, generate_pair, generate_sequence
 
 SMALL = NightFlightConfig(width=192, height=112, num_frames=24)
 

@@ -8,16 +8,22 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from test_training import optimise
 
 from mambatrack_ros.datasets.training_sets import load_coco, load_lol_pairs, load_trackingnet, load_webuav3m
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.training.data_spec import TRACKER_KINDS, build_tracker_source, parse_spec, split_day_frames
-from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
-    enhance_uint8, held_out_pairs, image_scores
+from mambatrack_ros.training.enhancer_stage import (
+    EnhancerData,
+    EnhancerObjective,
+    EnhancerPairs,
+    enhance_uint8,
+    held_out_pairs,
+    image_scores,
+)
 from mambatrack_ros.training.image_metrics import gamma_correct, psnr, ssim
 from mambatrack_ros.training.sources import GENERIC_PROMPT, PatchSource, pick_prompt
-from test_training import optimise
 
 
 def _img(path: Path, value: int = 120, size: tuple[int, int] = (64, 48)) -> Path:

@@ -47,7 +47,8 @@ class BagMessage:
 
 def msg_dir(package: str) -> Path:
     """Installed ``share/<package>/msg`` found through the ament index (AMENT_PREFIX_PATH, then this
-    interpreter's prefix, which is where a venv install of the ROS wheels puts it)."""
+    interpreter's prefix, which is where a venv install of the ROS wheels puts it).
+    """
     prefixes = [p for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p] + [sys.prefix]
     for prefix in prefixes:
         marker = Path(prefix, "share", "ament_index", "resource_index", "packages", package)
@@ -209,7 +210,8 @@ class BagWriter:
 
     def add_topic(self, topic: str, msgtype: str, like: Any = None) -> None:
         """Declare ``topic``; ``like`` is a rosbags connection to copy the definition from (when copying
-        topics out of another bag, possibly of types this environment does not know)."""
+        topics out of another bag, possibly of types this environment does not know).
+        """
         if topic in self._connections:
             if self._connections[topic].msgtype != msgtype:
                 raise BagError(f"bag {self.path}: topic {topic} already has type {self._connections[topic].msgtype}")

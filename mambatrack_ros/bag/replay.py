@@ -111,7 +111,8 @@ class ReplaySummary:
         if lat:
             lines.append(f"  per-frame time: mean {lat['mean_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, "
                          f"max {lat['max_ms']:.1f} ms")
-            lines.append("  per-frame stages (mean ms): " + ", ".join(f"{k} {v:.1f}" for k, v in self.stage_means().items()))
+            stages = ", ".join(f"{k} {v:.1f}" for k, v in self.stage_means().items())
+            lines.append(f"  per-frame stages (mean ms): {stages}")
         if self.scores is not None:
             s = self.scores
             lines.append(f"  vs ground truth ({s.num_frames} frames): AUC {s.auc:.3f}, P {s.precision:.3f}, "
@@ -123,7 +124,8 @@ class ReplaySummary:
 
 def choose_image_topic(reader: BagReader, requested: str | None = None) -> str:
     """The requested image topic, else the bag's only image topic, else the standard one; BagError
-    listing the bag's topics when there is none or the choice is ambiguous."""
+    listing the bag's topics when there is none or the choice is ambiguous.
+    """
     if requested:
         reader.require(requested, T.IMAGE_TYPES)
         return requested
@@ -260,7 +262,8 @@ def _timed(messages: Iterable[BagMessage], stages: dict[str, float]) -> Iterator
 
 def _image_view(msg: BagMessage, summary: ReplaySummary) -> object | None:
     """A zero-copy view of a bag image (the node reads its frames the same way); None, counted and
-    warned about, when its bytes are truncated."""
+    warned about, when its bytes are truncated.
+    """
     t0 = time.perf_counter()
     try:
         view = (image_from_cdr if msg.msgtype == T.IMAGE_TYPE else compressed_from_cdr)(msg.raw)

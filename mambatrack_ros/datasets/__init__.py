@@ -1,1 +1,3 @@
-"""datasets"""
+"""Dataset layouts (``sequences``: evaluation; ``training_sets``: training only) and the low-light
+simulation (``darken``).
+"""

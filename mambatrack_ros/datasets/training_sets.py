@@ -117,7 +117,8 @@ def load_coco(root: str | Path, split: str = "train2017", min_side: float = 8.0)
         x, y, w, h = (float(v) for v in ann["bbox"])
         if ann.get("iscrowd", 0) or min(w, h) < min_side:
             continue
-        objects.append(StaticObject(image_dir / files[ann["image_id"]], (x, y, w, h), names.get(ann["category_id"], "")))
+        objects.append(StaticObject(image_dir / files[ann["image_id"]], (x, y, w, h),
+                                    names.get(ann["category_id"], "")))
     return objects
 
 

@@ -88,7 +88,8 @@ class NodeChild(LoggedChild):
         deadline = time.monotonic() + timeout
         while "mambatrack ready" not in self.log_text():
             if not self.running:
-                raise BagError(f"the node exited ({self.proc.returncode}) before it was ready:\n{self.log_text()[-3000:]}")
+                raise BagError(f"the node exited ({self.proc.returncode}) before it was ready:\n"
+                               f"{self.log_text()[-3000:]}")
             if time.monotonic() > deadline:
                 raise BagError(f"the node was not ready after {timeout:.0f} s; see {self.log_path}")
             time.sleep(0.1)

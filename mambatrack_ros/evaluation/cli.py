@@ -1,8 +1,8 @@
-"""``mambatrack-eval``: run trackers on a benchmark folder (plain and/or darkened) and write the report.
+r"""``mambatrack-eval``: run trackers on a benchmark folder (plain and/or darkened) and write the report.
 
 Example::
 
-    mambatrack-eval --dataset ../shared/data/tracking --tracker mambatrack:tiny \\
+    mambatrack-eval --dataset ../shared/data/tracking --tracker mambatrack:tiny \
         --tracker nano:../shared/data/models/nanotrack_v2 --tracker mil --protocol both --jobs 2 --out eval_out
 
 Results land in ``OUT/results/<tag>/<tracker>/<seq>.txt`` (rerunning resumes), reports in

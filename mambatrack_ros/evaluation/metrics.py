@@ -193,7 +193,8 @@ def ope_scores(pred: np.ndarray, gt: np.ndarray, force_first: bool = True,
 
 def score(boxes: dict[int, Box | None], groundtruth: dict[int, Box]) -> OPEScores | None:
     """OPE scores of boxes keyed by frame (a replay's or a live run's, by header stamp) over the frames that
-    have ground truth; a frame without a box counts as a miss. None when no frame has both."""
+    have ground truth; a frame without a box counts as a miss. None when no frame has both.
+    """
     stamps = [s for s in boxes if s in groundtruth]
     if not stamps:
         return None

@@ -75,7 +75,8 @@ def onnxruntime_version() -> str:
 
 def _sessions(backbone: Path, head: Path, threads: int | None):
     """Backbone and head sessions; the backbone's fixed 255x255 input is made dynamic so 127 fits too
-    (onnxruntime has no option to relax a fixed input dim, hence the edit of the loaded ModelProto)."""
+    (onnxruntime has no option to relax a fixed input dim, hence the edit of the loaded ModelProto).
+    """
     onnxruntime_version()
     import onnx
     import onnxruntime as ort
@@ -96,7 +97,8 @@ def _sessions(backbone: Path, head: Path, threads: int | None):
 def subwindow(frame: np.ndarray, center: np.ndarray, out_size: int, crop_size: float,
               fill: np.ndarray) -> np.ndarray:
     """Upstream's ``get_subwindow``: the ``crop_size`` square at ``center`` (same rounding), padded with
-    ``fill`` (cast to uint8 as upstream's padded copy does) and resized to ``out_size``."""
+    ``fill`` (cast to uint8 as upstream's padded copy does) and resized to ``out_size``.
+    """
     c = (crop_size + 1) / 2
     x0 = int(math.floor(center[0] - c + 0.5))
     y0 = int(math.floor(center[1] - c + 0.5))

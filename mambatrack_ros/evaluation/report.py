@@ -18,8 +18,14 @@ import numpy as np
 
 from mambatrack_ros.datasets.sequences import Sequence, attribute_scheme, read_boxes
 from mambatrack_ros.evaluation.metrics import (
-    NORM_PRECISION_THRESHOLDS, PRECISION_THRESHOLDS, SUCCESS_THRESHOLDS, InvalidGT, OPEScores, aggregate,
-    ope_scores)
+    NORM_PRECISION_THRESHOLDS,
+    PRECISION_THRESHOLDS,
+    SUCCESS_THRESHOLDS,
+    InvalidGT,
+    OPEScores,
+    aggregate,
+    ope_scores,
+)
 from mambatrack_ros.evaluation.plots import Curve, plot_curves
 
 log = logging.getLogger(__name__)

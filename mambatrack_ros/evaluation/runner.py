@@ -210,7 +210,8 @@ def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path,
     """Track every sequence that has no complete result yet; returns the names that were run.
 
     ``threads`` is per worker process when ``jobs`` > 1 (0: the CPUs shared between them); with one job the
-    caller's thread settings apply (`runtime_threads.apply_threads`)."""
+    caller's thread settings apply (`runtime_threads.apply_threads`).
+    """
     if not spec.runs:
         return []
     claim_results(results_dir, spec)

@@ -198,7 +198,8 @@ class OpenCVTracker:
 def _seed_c_rand() -> None:
     """Reseed C ``rand()`` before each sequence: OpenCV's MIL draws its features and samples from it (and
     from ``cv::theRNG``, reseeded after create), so without this a sequence's result would depend on what
-    the same process ran before, and ``--jobs`` or a resumed run would change the numbers."""
+    the same process ran before, and ``--jobs`` or a resumed run would change the numbers.
+    """
     try:
         ctypes.CDLL(None).srand(_OPENCV_SEED)
     except (OSError, AttributeError, TypeError):  # no C runtime symbols in this process (Windows)

@@ -1,4 +1,4 @@
-"""CMM, the cross-modal Mamba network, exactly as the paper's equations:
+"""CMM, the cross-modal Mamba network, exactly as the paper's equations.
 
     H_x' = H_x * H_t;   H_vl = [H_x'; H_z];   H_v = [H_x; H_z]
     h_m = Linear_m(Norm_m(H_m));   y_m = SSM(SiLU(Conv1d(h_m)));   z_m = y_m * SiLU(h_v)   (m in {v, vl})
@@ -21,7 +21,8 @@ from .presets import ModelConfig
 
 class CrossModalMamba(nn.Module):
     """Fuses the visual tokens with the language feature; its sizes are the config's ``embed_dim``,
-    ``cmm_d_state``, ``cmm_expand`` and ``d_conv``."""
+    ``cmm_d_state``, ``cmm_expand`` and ``d_conv``.
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()

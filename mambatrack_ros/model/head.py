@@ -15,7 +15,7 @@ def _conv_bn_relu(cin: int, cout: int) -> nn.Sequential:
 
 
 def _tower(cin: int, channels: int, cout: int) -> nn.Sequential:
-    """cin -> C -> C/2 -> C/4 -> C/8 (conv-BN-ReLU), then a 1x1 conv to `cout` maps."""
+    """A conv tower: cin -> C -> C/2 -> C/4 -> C/8 (conv-BN-ReLU), then a 1x1 conv to `cout` maps."""
     widths = [cin, channels, channels // 2, channels // 4, channels // 8]
     layers = [_conv_bn_relu(a, b) for a, b in zip(widths, widths[1:])]
     return nn.Sequential(*layers, nn.Conv2d(widths[-1], cout, 1))
@@ -23,7 +23,8 @@ def _tower(cin: int, channels: int, cout: int) -> nn.Sequential:
 
 class CenterPredictor(nn.Module):
     """Score, offset and size maps from the search features; sizes from the config's ``embed_dim`` (input
-    channels), ``head_channels`` and ``feat_size``."""
+    channels), ``head_channels`` and ``feat_size``.
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -37,7 +38,7 @@ class CenterPredictor(nn.Module):
                 nn.init.xavier_uniform_(p)
 
     def forward(self, feat: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """feat (B, C, S, S) -> score (sigmoid, clamped 1e-4), size (sigmoid), offset (raw)."""
+        """The maps of ``feat`` (B, C, S, S): score (sigmoid, clamped 1e-4), size (sigmoid), offset (raw)."""
         score = self.ctr(feat).sigmoid().clamp(1e-4, 1 - 1e-4)
         size = self.size(feat).sigmoid().clamp(1e-4, 1 - 1e-4)
         return score, size, self.offset(feat)

@@ -82,7 +82,8 @@ def giou(pred_xyxy: Tensor, gt_xyxy: Tensor) -> tuple[Tensor, Tensor]:
 def tracking_loss(outputs: dict[str, Tensor], gt_boxes_cxcywh_norm: Tensor,
                   gt_heatmap: Tensor) -> tuple[Tensor, dict[str, float]]:
     """Total loss and its parts. outputs: the model's dict; gt boxes (B, 4) cxcywh in [0, 1] of the
-    search crop; gt_heatmap (B, S, S) or (B, 1, S, S) from `generate_heatmap`."""
+    search crop; gt_heatmap (B, S, S) or (B, 1, S, S) from `generate_heatmap`.
+    """
     pred = cxcywh_to_xyxy(outputs["pred_boxes"])
     if not torch.isfinite(pred).all():
         raise ValueError("tracking_loss: pred_boxes has non-finite values")

@@ -89,7 +89,8 @@ def a_log_init(d_inner: int, d_state: int, copies: int = 1) -> Tensor:
 
 def init_mamba_weights(module: nn.Module, n_layer: int) -> None:
     """mamba_ssm `_init_weights`: zero Linear biases (except dt), N(0, .02) embeddings, and out_proj
-    rescaled by 1/sqrt(n_layer) (prenorm residual rescaling)."""
+    rescaled by 1/sqrt(n_layer) (prenorm residual rescaling).
+    """
     for sub in module.modules():
         if isinstance(sub, nn.Linear) and sub.bias is not None and not getattr(sub.bias, "_no_reinit", False):
             nn.init.zeros_(sub.bias)

@@ -71,7 +71,8 @@ class MambaTrack(nn.Module):
 
     def encode_prompt(self, prompt: str, device: torch.device | str = "cpu") -> Tensor:
         """H_t (1, embed_dim) for one prompt. An empty prompt gives the [CLS]-only feature; pass
-        `text_feat=None` to `forward` to track without language instead."""
+        `text_feat=None` to `forward` to track without language instead.
+        """
         token_ids, lengths = self.tokenize([prompt], device)
         return self.encode_text(token_ids, lengths)
 
@@ -81,8 +82,8 @@ class MambaTrack(nn.Module):
         return self.mlle(images).clamp(0.0, 1.0)
 
     def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
-        """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem normalises them);
-        text_feat (B, C) or None.
+        """Crops in, maps out: template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem
+        normalises them); text_feat (B, C) or None.
 
         Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
         pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
@@ -111,7 +112,8 @@ def build_model(config: ModelConfig) -> MambaTrack:
 
 def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:
     """A copy of `model` (same weights, eval mode) whose enhancer runs at `mlle_scale=scale`: compares the
-    cheap path with the full one on one checkpoint, e.g. one stored before the field existed."""
+    cheap path with the full one on one checkpoint, e.g. one stored before the field existed.
+    """
     out = build_model(model.config.replace(mlle_scale=scale))
     out.load_state_dict(model.state_dict())
     return out.to(next(model.parameters()).device).eval()

@@ -27,7 +27,8 @@ from .presets import ModelConfig
 
 def channel_layer_norm(x: Tensor, norm: nn.LayerNorm) -> Tensor:
     """LayerNorm over dim 1 of (B, C, ...) with `norm`'s weight and bias, without moving channels last:
-    torch's layer_norm over a handful of channels on 65536 rows is ~50x slower than these few ops."""
+    torch's layer_norm over a handful of channels on 65536 rows is ~50x slower than these few ops.
+    """
     mean = x.mean(1, keepdim=True)
     centred = x - mean
     var = centred.pow(2).mean(1, keepdim=True)
@@ -53,7 +54,8 @@ class ChannelLayerNorm(nn.Module):
 
 class IlluminationAttention(nn.Module):
     """IFA's attention: queries from the illumination feature, keys/values from the image feature,
-    attention across channels (Restormer-style, cost linear in pixels)."""
+    attention across channels (Restormer-style, cost linear in pixels).
+    """
 
     def __init__(self, dim: int, heads: int) -> None:
         super().__init__()
@@ -111,7 +113,8 @@ class IFA(nn.Module):
 
 class SS2D(nn.Module):
     """VMamba's 2D selective scan: 4 directions (rows, columns, and both reversed), run as ONE scan call
-    with 4 groups, summed back, LayerNorm, gated by SiLU(z). Kept channels-first (B, C, H, W) throughout."""
+    with 4 groups, summed back, LayerNorm, gated by SiLU(z). Kept channels-first (B, C, H, W) throughout.
+    """
 
     def __init__(self, dim: int, d_state: int, expand: int = 2, d_conv: int = 3) -> None:
         super().__init__()
@@ -198,7 +201,8 @@ class IlluminationEstimator(nn.Module):
 
 class Restorer(nn.Module):
     """Damage restorer: 3x3 embed; 2 x (IFSSM, 4x4/2 conv on features and on F_lu); IFSSM bottleneck;
-    2 x (2x2 deconv, concat skip, 1x1, IFSSM); 3x3 out: the residual the caller adds to I_lu."""
+    2 x (2x2 deconv, concat skip, 1x1, IFSSM); 3x3 out: the residual the caller adds to I_lu.
+    """
 
     def __init__(self, n_feat: int, num_blocks: tuple[int, int, int], d_state: int, expand: int,
                  ffn_mult: int) -> None:
@@ -263,7 +267,7 @@ class MLLE(nn.Module):
         return illu_map[..., :h, :w], residual[..., :h, :w]
 
     def forward(self, img: Tensor) -> Tensor:
-        """img (B, 3, H, W) in [0, 1], any H, W -> enhanced (B, 3, H, W)."""
+        """The enhanced ``img``: (B, 3, H, W) in [0, 1], any H, W -> (B, 3, H, W)."""
         if self.scale == 1:
             illu_map, residual = self.maps(img)
         else:

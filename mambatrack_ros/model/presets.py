@@ -8,7 +8,6 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-
 STEMS = ("patch", "nanotrack_v3")
 MATCHES = ("none", "pixelwise")
 

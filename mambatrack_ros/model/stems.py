@@ -178,7 +178,8 @@ def load_nanotrack_stem(stem: NanoTrackStem, path: str | Path) -> None:
 
 def _read_upstream(path: str | Path) -> object:
     """Upstream's .pth also pickles its epoch (a numpy scalar) and optimiser: allow just those numpy types,
-    so no other code can run from the file."""
+    so no other code can run from the file.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: file not found")

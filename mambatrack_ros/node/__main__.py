@@ -21,7 +21,8 @@ LINGER_S = 0.3  # after the shutdown transition: time for its service answer to 
 class Interrupted(BaseException):
     """Raised by the signal handler while loading. Not KeyboardInterrupt: CPython remembers a
     KeyboardInterrupt that passed through C-run code (torch's start-up runs some) and then ends the process
-    by SIGINT (exit code -2) however the exception was handled."""
+    by SIGINT (exit code -2) however the exception was handled.
+    """
 
 
 class StopSignal:

@@ -123,7 +123,7 @@ class MambaTrackNode(LifecycleNode):
     # --- life cycle ---------------------------------------------------------------------------------------
 
     def start(self) -> None:
-        """configure + activate, for the plain node; raises the reason when the model cannot be loaded."""
+        """Configure + activate, for the plain node; raises the reason when the model cannot be loaded."""
         if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise self._configure_error or RuntimeError("configure failed")
         if self.trigger_activate() != TransitionCallbackReturn.SUCCESS:

@@ -37,7 +37,8 @@ PARAMETERS: dict[str, Option] = {**OPTIONS, **{opt.name: opt for opt in _NODE_OP
 
 def descriptor(opt: Option) -> ParameterDescriptor:
     """The ROS descriptor of a parameter (``ros2 param describe``). Numbers accept ints and floats, so
-    "threshold: 0" in YAML is fine, hence dynamic typing; the checks are ours (`settings_from_values`)."""
+    "threshold: 0" in YAML is fine, hence dynamic typing; the checks are ours (`settings_from_values`).
+    """
     return ParameterDescriptor(description=opt.help, additional_constraints=opt.describe(), dynamic_typing=True)
 
 

@@ -1,2 +1,3 @@
 """Generated night UAV flights with exact ground truth (`night_flight`), rendered in linear light (`draw`)
-and exposed by a night camera model (`sensor`)."""
+and exposed by a night camera model (`sensor`).
+"""

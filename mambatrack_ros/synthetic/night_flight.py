@@ -100,7 +100,8 @@ class NightFlightConfig:
 @dataclass(frozen=True)
 class SyntheticSequence:
     """A rendered flight. boxes: [N, 4] float64 xywh in frame pixels (clipped to the frame), always the
-    true position even while hidden; visibility: [N] fraction of the box not covered by the canopy."""
+    true position even while hidden; visibility: [N] fraction of the box not covered by the canopy.
+    """
 
     name: str
     frames: np.ndarray  # [N, H, W, 3] uint8 RGB
@@ -123,7 +124,8 @@ class SyntheticSequence:
 @dataclass(frozen=True)
 class _Mover:
     """A vehicle or pedestrian on the road. s: arc length per frame; lateral: offset from the centre line
-    (positive to the left of the road direction); reverse: travels towards decreasing s."""
+    (positive to the left of the road direction); reverse: travels towards decreasing s.
+    """
 
     kind: str
     s: np.ndarray
@@ -476,7 +478,8 @@ def generate_sequence(config: NightFlightConfig | None = None, seed: int = 0) ->
 def generate_pair(config: NightFlightConfig | None = None, seed: int = 0, max_gap: int = 30,
                   min_visibility: float = 0.5) -> tuple[np.ndarray, tuple, np.ndarray, tuple, str]:
     """A (template frame, box, search frame, box, prompt) training pair from one flight, rendering only
-    the two frames. Both frames are chosen where the target is at least `min_visibility` visible."""
+    the two frames. Both frames are chosen where the target is at least `min_visibility` visible.
+    """
     scene = NightFlightScene(config, seed)
     rng = np.random.default_rng([scene.seed, 0x70616972])
     ok = np.flatnonzero((scene.visibility >= min_visibility) & (scene.boxes[:, 2] >= 2) & (scene.boxes[:, 3] >= 2))
@@ -492,7 +495,8 @@ def generate_pair(config: NightFlightConfig | None = None, seed: int = 0, max_ga
 def _make_road(rng: np.random.Generator, extent: tuple[float, float]
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A gently curving road centre line sampled every _PATH_STEP px of arc length over `extent`:
-    (arc length s, points xy, heading)."""
+    (arc length s, points xy, heading).
+    """
     s = np.arange(extent[0], extent[1] + _PATH_STEP, _PATH_STEP)
     curvature = rng.uniform(1 / 900, 1 / 350) * np.sin(2 * np.pi * s / rng.uniform(500, 1500)
                                                       + rng.uniform(0, 2 * np.pi))

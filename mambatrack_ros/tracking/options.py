@@ -37,7 +37,8 @@ class Option:
     """One option: ``type`` is str, bool, int, float or list (numbers, as many as the default has; the node's
     initial ROI); the accepted values are ``choices`` (strings),
     ``pattern`` (a regex the whole string matches, worded by ``accepts``) or the bounds ``low`` / ``high``
-    (``low_open``: strictly above ``low``). Numbers must be finite."""
+    (``low_open``: strictly above ``low``). Numbers must be finite.
+    """
 
     name: str
     type: type
@@ -72,7 +73,8 @@ class Option:
 
     def check(self, value: Any, label: str) -> Any:
         """``value`` if it is accepted (an int given for a float option becomes a float), else a ValueError
-        naming ``label`` (how the front end calls the option), what is accepted and the value."""
+        naming ``label`` (how the front end calls the option), what is accepted and the value.
+        """
         if self._accepted(value):
             return float(value) if self.type is float else list(value) if self.type is list else value
         raise ValueError(f"{label} must be {self.describe()}, got {value!r}")

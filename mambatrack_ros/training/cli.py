@@ -14,16 +14,27 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, load_matching, read_checkpoint, \
-    save_checkpoint
+from mambatrack_ros.model.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_matching,
+    read_checkpoint,
+    save_checkpoint,
+)
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
-from mambatrack_ros.training.enhancer_stage import EnhancerData, EnhancerObjective, EnhancerPairs, \
-    enhance_uint8, held_out_pairs, image_scores
 from mambatrack_ros.training.distill import StemDistillation
+from mambatrack_ros.training.enhancer_stage import (
+    EnhancerData,
+    EnhancerObjective,
+    EnhancerPairs,
+    enhance_uint8,
+    held_out_pairs,
+    image_scores,
+)
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
@@ -113,7 +124,8 @@ def parser() -> argparse.ArgumentParser:
 
 def _config(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(stage=args.command, preset=args.preset, out=args.out, steps=args.steps,
-                       batch_size=args.batch_size, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult, weight_decay=args.weight_decay,
+                       batch_size=args.batch_size, lr=args.lr, backbone_lr_mult=args.backbone_lr_mult,
+                       weight_decay=args.weight_decay,
                        grad_clip=args.grad_clip, lr_drop_at=args.lr_drop_at, amp=not args.no_amp,
                        workers=args.workers, seed=args.seed, threads=args.threads, log_every=args.log_every,
                        ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,

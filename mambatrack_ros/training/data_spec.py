@@ -13,10 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mambatrack_ros.datasets.sequences import Sequence, load_dataset, load_sequence
-from mambatrack_ros.datasets.training_sets import IMAGE_SUFFIXES, load_coco, load_lol_pairs, load_trackingnet, \
-    load_webuav3m
-from mambatrack_ros.training.sources import Clip, ClipSource, PatchSource, Source, StaticSource, pick_prompt, \
-    read_rgb
+from mambatrack_ros.datasets.training_sets import (
+    IMAGE_SUFFIXES,
+    load_coco,
+    load_lol_pairs,
+    load_trackingnet,
+    load_webuav3m,
+)
+from mambatrack_ros.training.sources import Clip, ClipSource, PatchSource, Source, StaticSource, pick_prompt, read_rgb
 
 TRACKER_KINDS = ("synthetic", "seq", "trackingnet", "webuav3m", "coco", "patches")
 ENHANCER_KINDS = ("day", "lol")
@@ -77,7 +81,8 @@ def build_tracker_source(spec: DataSpec, synthetic_loader) -> Source:
 
 def split_day_frames(spec: DataSpec, held_out: float = 0.2) -> tuple[list[Path], list[Path]]:
     """(train, held-out) normal-light frames. A sequence's last `held_out` share of frames is held out
-    whole (neighbouring frames are near-duplicates, so an interleaved split would leak)."""
+    whole (neighbouring frames are near-duplicates, so an interleaved split would leak).
+    """
     path = Path(spec.path)
     groups = [list(s.frames) for s in read_sequences(path)] if _has_sequences(path) else [image_files(path)]
     train, val = [], []

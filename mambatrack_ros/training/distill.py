@@ -20,7 +20,8 @@ from mambatrack_ros.model.stems import NANOTRACK_V3_CHANNELS, NanoTrackStem, loa
 
 def distilled_module(stem: nn.Module) -> nn.Module:
     """The part of the stem whose output meets the teacher's: a NanoTrack stem's backbone (its neck, a
-    projection that upstream never trained, is the student's own), else the whole stem."""
+    projection that upstream never trained, is the student's own), else the whole stem.
+    """
     return stem.features if isinstance(stem, NanoTrackStem) else stem
 
 

@@ -40,7 +40,8 @@ def _load(ref: ImageRef) -> np.ndarray:
 def random_crop_pair(low: np.ndarray, normal: np.ndarray, rng: np.random.Generator, size: int
                      ) -> tuple[np.ndarray, np.ndarray]:
     """The same square region of both images (side 0.5x-2x `size`, resized to `size`), so the enhancer
-    sees objects at the scales tracker crops show them."""
+    sees objects at the scales tracker crops show them.
+    """
     h, w = low.shape[:2]
     side = int(min(h, w, max(16, size * np.exp(rng.uniform(np.log(0.5), np.log(2.0))))))
     y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
@@ -58,7 +59,8 @@ instead of over-amplifying it into clipped, colour-shifted highlights."""
 
 class EnhancerPairs(Dataset):
     """Item `i` (fixed by (seed, i)): a (low, normal) crop pair, darkened-day or captured; a `mild_prob`
-    share of the darkened pairs uses the `MILD` look."""
+    share of the darkened pairs uses the `MILD` look.
+    """
 
     def __init__(self, data: EnhancerData, size: int = 128, length: int = 10**9, seed: int = 0,
                  darken_cfg: DarkenConfig = DarkenConfig(), mild_prob: float = 0.0):
@@ -132,7 +134,8 @@ def image_scores(pairs: list[tuple[np.ndarray, np.ndarray]], enhance: Callable[[
 def contact_sheet(model: MambaTrack, images: list[np.ndarray], device: torch.device | str = "cpu",
                   width: int = 320) -> tuple[np.ndarray, list[dict[str, float]]]:
     """Rows of input | gamma correction | enhancer for unpaired low-light photos (RGB uint8), plus each
-    image's no-reference figures: mean brightness and RMS contrast (0-255) of the three."""
+    image's no-reference figures: mean brightness and RMS contrast (0-255) of the three.
+    """
     rows, stats = [], []
     for image in images:
         h = max(4, int(round(image.shape[0] * width / image.shape[1] / 4)) * 4)

@@ -158,7 +158,8 @@ class StepSampler(Sampler[int]):
 @dataclass
 class Stage:
     """How a stage turns a batch into a loss. `module` is what DDP wraps (its forward returns
-    `(loss, stats)`); `model` is the MambaTrack whose weights are saved."""
+    `(loss, stats)`); `model` is the MambaTrack whose weights are saved.
+    """
 
     model: nn.Module
     module: nn.Module
@@ -188,7 +189,8 @@ class Interrupted(KeyboardInterrupt):
 
 class _StopFlag:
     """Signal handlers only raise this flag; the loop stops between steps, so the saved step count and the
-    optimiser state always agree."""
+    optimiser state always agree.
+    """
 
     def __init__(self) -> None:
         self.signal = ""

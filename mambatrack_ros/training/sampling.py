@@ -34,7 +34,8 @@ class PairConfig:
 
 def jitter_box(box: Box, rng: np.random.Generator, scale_jitter: float, center_jitter: float) -> Box:
     """OSTrack `_get_jittered_box`: log-normal size jitter, then a centre shift of up to
-    `center_jitter * sqrt(area) / 2` in each direction."""
+    `center_jitter * sqrt(area) / 2` in each direction.
+    """
     x, y, w, h = box
     wh = np.array([w, h]) * np.exp(rng.standard_normal(2) * scale_jitter)
     max_off = float(np.sqrt(wh.prod())) * center_jitter
@@ -75,7 +76,8 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
 
 class PairDataset(Dataset):
     """A mix of sources with weights; the draw of item `i` is fixed by (seed, i), so DDP ranks (which ask for
-    disjoint indices) never share a pair and a resumed run continues with the pairs it would have drawn."""
+    disjoint indices) never share a pair and a resumed run continues with the pairs it would have drawn.
+    """
 
     def __init__(self, sources: list[tuple[Source, float]], cfg: PairConfig, length: int, seed: int = 0,
                  keep_day: bool = False):

@@ -39,7 +39,8 @@ def render_cache(folder: str | Path, seeds: list[int], config: NightFlightConfig
 
 def load_cache(folder: str | Path, hide_occluded: bool = True) -> list[Clip]:
     """The cached flights as clips. For training (`hide_occluded`), boxes of mostly hidden frames are
-    zeroed so they are never sampled; for scoring, the true boxes stay (as in the demo bag's ground truth)."""
+    zeroed so they are never sampled; for scoring, the true boxes stay (as in the demo bag's ground truth).
+    """
     folder = Path(folder)
     clips = []
     for meta_path in sorted(folder.glob("*.json"), key=lambda p: int(p.stem)):
@@ -56,7 +57,8 @@ def load_cache(folder: str | Path, hide_occluded: bool = True) -> list[Clip]:
 
 def export_sequences(folder: str | Path, out: str | Path) -> list[Path]:
     """Cached flights as OTB-layout sequence folders (`img/%04d.png`, `groundtruth_rect.txt` with the true
-    boxes, `language.txt`), so `mambatrack-eval` scores them like any benchmark. PNG keeps the noise exact."""
+    boxes, `language.txt`), so `mambatrack-eval` scores them like any benchmark. PNG keeps the noise exact.
+    """
     out = Path(out)
     written = []
     for clip in load_cache(folder, hide_occluded=False):

@@ -28,7 +28,8 @@ def freeze_for_stage2(model: MambaTrack) -> None:
 
 def stem_schedule(model: MambaTrack, freeze_steps: int):
     """A per-step hook: the pretrained stem is frozen for the first ``freeze_steps`` steps (the new layers
-    learn to read it first, as NanoTrack froze its backbone for 10 of 50 epochs), then trained."""
+    learn to read it first, as NanoTrack froze its backbone for 10 of 50 epochs), then trained.
+    """
     def at_step(step: int) -> None:
         trainable = step >= freeze_steps
         if next(model.backbone.stem.parameters()).requires_grad != trainable:

@@ -1,5 +1,6 @@
 """OPE scores of the network being trained, through the runtime `Tracker` (so validation measures exactly
-what the node will do: crops, enhancer gating, Hanning window, lost handling)."""
+what the node will do: crops, enhancer gating, Hanning window, lost handling).
+"""
 from __future__ import annotations
 
 from pathlib import Path
