@@ -22,29 +22,21 @@ PROFILE = Path(__file__).resolve().parents[1] / "params" / "fastdds.xml"
 def expected_message():
     """Every field kind of the type set to a distinct non-default value, so a dropped field shows."""
     from geometry_msgs.msg import PoseWithCovariance
-    from vision_msgs.msg import (
-        BoundingBox2D,
-        Detection2D,
-        Detection2DArray,
-        ObjectHypothesis,
-        ObjectHypothesisWithPose,
-        Point2D,
-        Pose2D,
-    )
+    from vision_msgs import msg as vision
 
-    msg = Detection2DArray()
+    msg = vision.Detection2DArray()
     msg.header.stamp.sec, msg.header.stamp.nanosec = 1_700_000_123, 456_789_012
     msg.header.frame_id = "camera_optical"
     for k in range(3):
-        det = Detection2D(header=msg.header, id=f"track-{k}")
-        det.bbox = BoundingBox2D(center=Pose2D(position=Point2D(x=100.25 + k, y=50.5 - k), theta=0.125 * k),
-                                 size_x=30.0 + k, size_y=20.0 * (k + 1))
+        det = vision.Detection2D(header=msg.header, id=f"track-{k}")
+        centre = vision.Pose2D(position=vision.Point2D(x=100.25 + k, y=50.5 - k), theta=0.125 * k)
+        det.bbox = vision.BoundingBox2D(center=centre, size_x=30.0 + k, size_y=20.0 * (k + 1))
         for j in range(k + 1):
             pose = PoseWithCovariance()
             pose.pose.position.x, pose.pose.orientation.w = float(j), 1.0
             pose.covariance[7 * j] = 0.01 * (j + 1)
-            det.results.append(ObjectHypothesisWithPose(
-                hypothesis=ObjectHypothesis(class_id=f"uav-{j}", score=0.9 - 0.1 * j), pose=pose))
+            det.results.append(vision.ObjectHypothesisWithPose(
+                hypothesis=vision.ObjectHypothesis(class_id=f"uav-{j}", score=0.9 - 0.1 * j), pose=pose))
         msg.detections.append(det)
     return msg
 

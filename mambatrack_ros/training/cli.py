@@ -26,15 +26,8 @@ from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
+from mambatrack_ros.training import enhancer_stage as stage1
 from mambatrack_ros.training.distill import StemDistillation
-from mambatrack_ros.training.enhancer_stage import (
-    EnhancerData,
-    EnhancerObjective,
-    EnhancerPairs,
-    enhance_uint8,
-    held_out_pairs,
-    image_scores,
-)
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
@@ -162,7 +155,7 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
     specs = [data_spec.parse_spec(s, data_spec.ENHANCER_KINDS) for s in cfg.data]
     if not specs:
         raise SystemExit("mambatrack-train enhancer: give at least one --data day=PATH or --data lol=PATH")
-    train, val = EnhancerData([], []), EnhancerData([], [])
+    train, val = stage1.EnhancerData([], []), stage1.EnhancerData([], [])
     for spec in specs:
         if spec.kind == "day":
             t, v = data_spec.split_day_frames(spec)
@@ -172,15 +165,16 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
             t, v = data_spec.split_lol(spec)
             train.captured.extend(t)
             val.captured.extend(v)
-    pairs = held_out_pairs(val, args.val_pairs) if (val.day or val.captured) else []
+    pairs = stage1.held_out_pairs(val, args.val_pairs) if (val.day or val.captured) else []
 
     def build(resumed: nn.Module | None, d: Dist) -> Stage:
         model = _initial_model(cfg, resumed, d.device)
         model.requires_grad_(False)
         model.mlle.requires_grad_(True)
-        validate = (lambda m: image_scores(pairs, lambda ims: enhance_uint8(m, ims, d.device))) if pairs else None
-        pairs_ds = EnhancerPairs(train, size=args.crop, seed=cfg.seed, mild_prob=args.mild_prob)
-        return Stage(model, EnhancerObjective(model), pairs_ds,
+        validate = (lambda m: stage1.image_scores(pairs, lambda ims: stage1.enhance_uint8(m, ims, d.device))
+                    ) if pairs else None
+        pairs_ds = stage1.EnhancerPairs(train, size=args.crop, seed=cfg.seed, mild_prob=args.mild_prob)
+        return Stage(model, stage1.EnhancerObjective(model), pairs_ds,
                      validate, "psnr_enhancer")
     return build
 
