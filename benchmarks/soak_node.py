@@ -17,29 +17,28 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import random
 import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from mambatrack_ros.ros_env import local_dds_environment
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "test"))  # the DDS helpers the tests use
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
-os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "params" / "fastdds.xml"))
+local_dds_environment()  # as the tests: loopback, a domain of its own, the shared-memory profile
 
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from ros_helpers import NodeProcess, RosClient, moving_square  # noqa: E402
 from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
 
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns  # noqa: E402
 from msg_adapters.diagnostics import read_diagnostics  # noqa: E402
-from ros_helpers import NodeProcess, RosClient, moving_square  # noqa: E402
 
 PROMPTS = ("yellow box", "bright square", "the target")
 BEST_EFFORT = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)

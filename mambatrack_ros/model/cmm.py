@@ -1,4 +1,4 @@
-"""CMM, the cross-modal Mamba network, exactly as the paper's equations:
+"""CMM, the cross-modal Mamba network, exactly as the paper's equations.
 
     H_x' = H_x * H_t;   H_vl = [H_x'; H_z];   H_v = [H_x; H_z]
     h_m = Linear_m(Norm_m(H_m));   y_m = SSM(SiLU(Conv1d(h_m)));   z_m = y_m * SiLU(h_v)   (m in {v, vl})
@@ -16,12 +16,18 @@ import torch
 from torch import Tensor, nn
 
 from .mamba import RMSNorm, a_log_init, branch_layers, conv_and_scan, dt_rank_for
+from .presets import ModelConfig
 
 
 class CrossModalMamba(nn.Module):
-    def __init__(self, dim: int, d_state: int = 16, expand: int = 2, d_conv: int = 4) -> None:
+    """Fuses the visual tokens with the language feature; its sizes are the config's ``embed_dim``,
+    ``cmm_d_state``, ``cmm_expand`` and ``d_conv``.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.d_inner = expand * dim
+        dim, d_state, d_conv = config.embed_dim, config.cmm_d_state, config.d_conv
+        self.d_inner = config.cmm_expand * dim
         self.d_conv = d_conv
         rank = dt_rank_for(dim)
         self.norm_v, self.norm_vl = RMSNorm(dim), RMSNorm(dim)

@@ -23,7 +23,12 @@ log = logging.getLogger(__name__)
 
 
 class MambaTrack(nn.Module):
-    """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in."""
+    """The parts are built by ``build_model`` (as OSTrack's ``build_ostrack``) and passed in.
+
+    Every part takes the `ModelConfig` and reads the sizes it needs (a part that is chosen, such as the
+    encoder's stem, is built by the builder and passed in as well), so a new size reaches its part without
+    changing a builder's call.
+    """
 
     def __init__(self, config: ModelConfig, mlle: MLLE, backbone: VisionMambaEncoder, language: LanguageEncoder,
                  cmm: CrossModalMamba, head: CenterPredictor) -> None:
@@ -66,7 +71,8 @@ class MambaTrack(nn.Module):
 
     def encode_prompt(self, prompt: str, device: torch.device | str = "cpu") -> Tensor:
         """H_t (1, embed_dim) for one prompt. An empty prompt gives the [CLS]-only feature; pass
-        `text_feat=None` to `forward` to track without language instead."""
+        `text_feat=None` to `forward` to track without language instead.
+        """
         token_ids, lengths = self.tokenize([prompt], device)
         return self.encode_text(token_ids, lengths)
 
@@ -77,13 +83,14 @@ class MambaTrack(nn.Module):
 
     def template_features(self, template: Tensor) -> Tensor:
         """The template's stem features (B, C, 8, 8) from the RGB crop (B, 3, 128, 128) in [0, 1]: the part of
-        the network that sees only the template, so a tracker runs it once per track, not every frame."""
+        the network that sees only the template, so a tracker runs it once per track, not every frame.
+        """
         _check_crop("template", template, self.config.template_size)
         return self.backbone.stem(template)
 
     def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
-        """template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem normalises them);
-        text_feat (B, C) or None.
+        """Crops in, maps out: template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem
+        normalises them); text_feat (B, C) or None.
 
         Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
         pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
@@ -111,15 +118,14 @@ def _check_crop(name: str, img: Tensor, size: int) -> None:
 
 def build_model(config: ModelConfig) -> MambaTrack:
     """The parts ``config`` names, freshly initialised (pretrained weights are loaded afterwards)."""
-    return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config),
-                      language=LanguageEncoder(config),
-                      cmm=CrossModalMamba(config.embed_dim, config.cmm_d_state, config.cmm_expand, config.d_conv),
-                      head=CenterPredictor(config.embed_dim, config.head_channels, config.feat_size))
+    return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config), language=LanguageEncoder(config),
+                      cmm=CrossModalMamba(config), head=CenterPredictor(config))
 
 
 def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:
     """A copy of `model` (same weights, eval mode) whose enhancer runs at `mlle_scale=scale`: compares the
-    cheap path with the full one on one checkpoint, e.g. one stored before the field existed."""
+    cheap path with the full one on one checkpoint, e.g. one stored before the field existed.
+    """
     out = build_model(model.config.replace(mlle_scale=scale))
     out.load_state_dict(model.state_dict())
     return out.to(next(model.parameters()).device).eval()

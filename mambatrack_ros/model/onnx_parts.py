@@ -19,10 +19,9 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-log = logging.getLogger(__name__)
+from mambatrack_ros.types import RUNTIMES
 
-RUNTIMES = ("auto", "torch", "onnxruntime")
-"""``auto``: onnxruntime on the CPU when it is installed, else torch; ``onnxruntime`` warns when it cannot."""
+log = logging.getLogger(__name__)
 
 
 class OnnxPart(nn.Module):
@@ -43,7 +42,8 @@ class OnnxPart(nn.Module):
 
 def export_part(module: nn.Module, example: Tensor, name: str, threads: int) -> OnnxPart:
     """``module`` as an onnxruntime session; batch, height and width stay dynamic (one graph for template
-    and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE)."""
+    and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE).
+    """
     import onnxruntime as ort
 
     buffer = io.BytesIO()

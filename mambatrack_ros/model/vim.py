@@ -60,7 +60,8 @@ class VisionMambaEncoder(nn.Module):
 
     def forward(self, feat_z: Tensor, search: Tensor) -> Tensor:
         """``feat_z``: the template's stem features (``stem(template)``, computed once per track); ``search``:
-        the RGB crop in [0, 1] (the stem normalises it as it needs)."""
+        the RGB crop in [0, 1] (the stem normalises it as it needs).
+        """
         feat_x = self.stem(search)
         z = feat_z.flatten(2).transpose(1, 2) + self.pos_embed_z
         x = feat_x.flatten(2).transpose(1, 2) + self.pos_embed_x
