@@ -9,7 +9,8 @@ The scene: a curving road with sidewalks, buildings and trees under street lamps
 light, some off) and moonlight; a target (a vehicle with head- and tail-lights, or a pedestrian carrying a
 torch) moving along the road; look-alike distractors in the same and the oncoming lane; a tree canopy that
 hides the target for a few frames. The drone follows the target with lag, drifts, shakes, rotates and
-changes altitude (scale change). The camera integrates linear radiance with motion blur, then adds shot and
+changes altitude (scale change); optionally it looks away once (`out_of_view`): it pans until the target
+leaves the view on one side, swings round and pans back, so the target re-enters from the other side. The camera integrates linear radiance with motion blur, then adds shot and
 read noise, a colour cast and a tone curve (`sensor.expose`).
 """
 from __future__ import annotations
@@ -58,6 +59,8 @@ class NightFlightConfig:
     num_distractors: int = 2
     occlusion: bool = True
     occlusion_frames: int = 8  # about how many frames the canopy hides the target
+    out_of_view: bool = False  # the drone looks away once: the target leaves the view and comes back
+    out_of_view_frames: int = 20  # frames the view is fully away (the pans out and back add a few)
     scale_range: float = 2.5  # max / min drone altitude factor over a cycle (target scale change)
     exposure: tuple[float, float] = (0.6, 1.4)
     photons: tuple[float, float] = (80.0, 300.0)  # electrons at digital white: fewer is noisier
@@ -83,6 +86,9 @@ class NightFlightConfig:
             raise bad("num_distractors", "must be >= 0")
         if self.occlusion_frames < 1:
             raise bad("occlusion_frames", "must be >= 1")
+        if self.out_of_view and self.out_of_view_frames + 2 * _pan_frames(self.fps) > 0.6 * self.num_frames:
+            raise bad("out_of_view_frames", f"with the pans ({_pan_frames(self.fps)} frames each way) it must fit "
+                      f"in 60 % of num_frames={self.num_frames}")
         if self.scale_range < 1.0:
             raise bad("scale_range", "must be >= 1 (1 = constant altitude)")
         for name in ("exposure", "photons", "read_noise"):
@@ -100,7 +106,8 @@ class NightFlightConfig:
 @dataclass(frozen=True)
 class SyntheticSequence:
     """A rendered flight. boxes: [N, 4] float64 xywh in frame pixels (clipped to the frame), always the
-    true position even while hidden; visibility: [N] fraction of the box not covered by the canopy."""
+    true position even while hidden, NaN while out of view (`out_of_view` flights); visibility: [N]
+    fraction of the box not covered by the canopy (0 out of view)."""
 
     name: str
     frames: np.ndarray  # [N, H, W, 3] uint8 RGB
@@ -166,6 +173,9 @@ class NightFlightScene:
         self._radiance, self._illum = self._build_world(rng)
         self.boxes = np.array([self._box(self.target, i) for i in range(n)], np.float64)
         self.visibility = np.array([self._visible(i) for i in range(n)], np.float64)
+        if config.out_of_view:  # absent, as the benchmarks mark it; other flights keep their boxes as they were
+            away = (self.boxes[:, 2] < 1) | (self.boxes[:, 3] < 1)
+            self.boxes[away], self.visibility[away] = np.nan, 0.0
         self.prompt = _prompt(self.target)
         self.attributes = self._attributes()
 
@@ -175,6 +185,12 @@ class NightFlightScene:
     @property
     def name(self) -> str:
         return f"night_flight_{self.target.kind}_{self.seed:06d}"
+
+    def distractor_boxes(self) -> np.ndarray:
+        """[D, N, 4] boxes of the look-alikes per frame (clipped like the target's; zero size out of view),
+        so an evaluation can tell a jump to a distractor from other failures."""
+        n = len(self)
+        return np.array([[self._box(d, i) for i in range(n)] for d in self.distractors], np.float64).reshape(-1, n, 4)
 
     # ----------------------------------------------------------------- movers
     def _make_target(self, rng: np.random.Generator, kind: str) -> _Mover:
@@ -252,6 +268,21 @@ class NightFlightScene:
             shake[a:b] += rng.normal(0.0, 7.0, (b - a, 2))
         shake *= cfg.camera_shake * min(cfg.width, cfg.height) / 360.0 / self._zoom[:, None]
         self._centre = follow + drift + shake
+        if cfg.out_of_view:  # its own generator, so the rest of the flight is the one without the look-away
+            self._centre += self._look_away(np.random.default_rng([self.seed, 0x6F6F76]))
+
+    def _look_away(self, rng: np.random.Generator) -> np.ndarray:
+        """[N, 2] camera offset: pan out along one direction, swing it half a turn while the target is out of
+        view, pan back; far enough that the whole target leaves the frame."""
+        cfg, n = self.config, self.config.num_frames
+        pan, hold = _pan_frames(cfg.fps), cfg.out_of_view_frames
+        first = int(rng.integers(int(0.25 * n), max(int(0.25 * n) + 1, n - 2 * pan - hold - int(0.15 * n))))
+        k = np.arange(n) - first
+        smooth = lambda x: np.clip(x, 0.0, 1.0) ** 2 * (3.0 - 2.0 * np.clip(x, 0.0, 1.0))  # noqa: E731
+        out = smooth(k / pan) * (1.0 - smooth((k - pan - hold) / pan))
+        angle = rng.uniform(0, 2 * np.pi) + np.pi * smooth((k - pan) / hold)
+        reach = 1.3 * (0.5 * np.hypot(cfg.width, cfg.height) / self._zoom + self.target.length)
+        return (out * reach)[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=1)
 
     def _affine(self, i: int) -> np.ndarray:
         """2x3 map from world-map pixels to frame pixels at frame i."""
@@ -436,7 +467,8 @@ class NightFlightScene:
     # ----------------------------------------------------------------- description
     def _attributes(self) -> tuple[str, ...]:
         """UAV123/UAVDark-style attribute names, measured on this flight's ground truth."""
-        b = self.boxes
+        visible = ~np.isnan(self.boxes[:, 0])  # out of view: NaN
+        b, seen = self.boxes[visible], self.visibility[visible]
         attrs = ["low_illumination", "camera_motion"]
         area = np.maximum(b[:, 2] * b[:, 3], 1e-6)
         ratio = np.sqrt(area / area[0])
@@ -446,14 +478,17 @@ class NightFlightScene:
         ar = aspect / aspect[0]
         if ar.max() > 2.0 or ar.min() < 0.5:
             attrs.append("aspect_ratio_change")
-        if self.visibility.min() < 0.05:
+        if seen.min() < 0.05:
             attrs.append("full_occlusion")
-        elif self.visibility.min() < 0.95:
+        elif seen.min() < 0.95:
             attrs.append("partial_occlusion")
+        if not visible.all():
+            attrs.append("out_of_view")
         if any(d.kind == self.target.kind for d in self.distractors):
             attrs.append("similar_object")
-        centres = b[:, :2] + b[:, 2:] / 2
-        if len(b) > 1 and np.hypot(*np.diff(centres, axis=0).T).max() > 20.0:
+        centres = self.boxes[:, :2] + self.boxes[:, 2:] / 2
+        steps = np.hypot(*np.diff(centres, axis=0).T)  # NaN next to out-of-view frames
+        if np.any(steps[np.isfinite(steps)] > 20.0):
             attrs.append("fast_motion")
         blur = np.array([np.hypot(*(self._affine(i)[:, 2] - self._affine(i - 1)[:, 2]))
                          for i in range(1, len(self))]) * self.config.shutter
@@ -489,6 +524,11 @@ def generate_pair(config: NightFlightConfig | None = None, seed: int = 0, max_ga
 
 
 # --------------------------------------------------------------------- helpers
+def _pan_frames(fps: float) -> int:
+    """Frames of one look-away pan (0.6 s): quick, as a drone operator swings the camera."""
+    return max(2, round(0.6 * fps))
+
+
 def _make_road(rng: np.random.Generator, extent: tuple[float, float]
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A gently curving road centre line sampled every _PATH_STEP px of arc length over `extent`:

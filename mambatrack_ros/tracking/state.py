@@ -10,10 +10,13 @@ class TrackState(str, enum.Enum):
     IDLE = "idle"
     TRACKING = "tracking"
     LOST = "lost"
+    REDETECTING = "redetecting"
+    """Lost, and searching the whole frame for the target (``redetect_windows`` > 0)."""
     # The contract (docs/ARCHITECTURE.md) spells the members in lower case; both spellings work.
     idle = "idle"
     tracking = "tracking"
     lost = "lost"
+    redetecting = "redetecting"
 
     def __str__(self) -> str:
         return self.value
@@ -26,9 +29,11 @@ class LostMonitor:
     needs one frame at or above the threshold.
     """
 
-    def __init__(self, score_threshold: float, lost_frames: int) -> None:
+    def __init__(self, score_threshold: float, lost_frames: int, redetect: bool = False) -> None:
         self.score_threshold = score_threshold
         self.lost_frames = lost_frames
+        self.redetect = redetect
+        """Report the lost state as ``redetecting``: the tracker searches the whole frame meanwhile."""
         self.state = TrackState.IDLE
         self.low_score_frames = 0
 
@@ -50,5 +55,9 @@ class LostMonitor:
         else:
             self.low_score_frames += 1
             if self.low_score_frames >= self.lost_frames:
-                self.state = TrackState.LOST
+                self.state = TrackState.REDETECTING if self.redetect else TrackState.LOST
         return self.state
+
+    @property
+    def lost(self) -> bool:
+        return self.state in (TrackState.LOST, TrackState.REDETECTING)

@@ -4,7 +4,8 @@ OSTrack's test-time procedure (``lib/test/tracker/ostrack.py``): the template is
 initialisation (2x the target side, resized to 128), every frame a search crop (4x, resized to 256) is
 taken around the previous box, the score map is multiplied by a cosine window, the peak is decoded,
 mapped back to frame pixels and clipped. On top of that, what a robot needs: an explicit lost state with a
-wider search, a per-frame enhancer decision, a cached language feature, validation and stage timings.
+wider search and, optionally, a budgeted search of the whole frame (``redetect.py``), a per-frame enhancer
+decision, a cached language feature, validation and stage timings.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import torch
 
 from mambatrack_ros.tracking.crops import Box, clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
+from mambatrack_ros.tracking.redetect import RedetectScan
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
 
@@ -58,6 +60,13 @@ class TrackerConfig:
     """Smallest box side in pixels after clipping (OSTrack's clip margin)."""
     size_rate: float = 1.0
     """Share of the predicted size change applied per frame, in (0, 1]; 1 = OSTrack (no damping)."""
+    redetect_windows: int = 0
+    """While lost, also search this many windows of the whole frame per frame (batched, round-robin, at the
+    last confident scale, ``lost_search_factor`` times its side); 0 = off. The state reads ``redetecting``."""
+    redetect_threshold: float = 0.5
+    """Score a re-detection window must reach to become a candidate, and again to confirm it."""
+    redetect_confirm_frames: int = 1
+    """Frames in a row a candidate must score again (searched as a tracking crop) before the track resumes."""
 
     def __post_init__(self) -> None:
         for name in ("checkpoint", "preset", "device", "enhance_mode"):
@@ -74,8 +83,16 @@ class TrackerConfig:
         _check_number(self, "enhance_threshold", 0.0, 1.0)
         _check_number(self, "score_threshold", 0.0, 1.0)
         _check_number(self, "size_rate", 0.0, 1.0, low_inclusive=False)
-        if isinstance(self.lost_frames, bool) or not isinstance(self.lost_frames, int) or self.lost_frames < 1:
-            raise ValueError(f"TrackerConfig.lost_frames must be an integer >= 1, got {self.lost_frames!r}")
+        _check_number(self, "redetect_threshold", 0.0, 1.0)
+        for name, low in (("lost_frames", 1), ("redetect_windows", 0), ("redetect_confirm_frames", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"TrackerConfig.{name} must be an integer >= {low}, got {value!r}")
+        if self.redetect_windows and self.redetect_threshold < self.score_threshold:
+            raise ValueError(
+                f"TrackerConfig.redetect_threshold ({self.redetect_threshold}) must be at least score_threshold "
+                f"({self.score_threshold}): a re-detected target must look at least as sure as a tracked one"
+            )
         for name in ("template_factor", "search_factor", "lost_search_factor", "min_box_size"):
             _check_number(self, name, 0.0, math.inf, low_inclusive=False)
         if self.lost_search_factor < self.search_factor:
@@ -159,6 +176,12 @@ class TrackResult:
     """Mean brightness of the search crop in [0, 1] that the enhancer decision used."""
     low_score_frames: int = 0
     """Consecutive frames below ``score_threshold`` so far."""
+    searched: tuple[Box, ...] = ()
+    """Re-detection windows searched this frame, ``(x, y, side, side)`` in frame pixels."""
+    coverage: float = 0.0
+    """Share of the frame the re-detection windows have searched since the target was lost, in [0, 1]."""
+    candidate: Box | None = None
+    """A re-detected box awaiting confirmation on the next frame(s), if any."""
 
 
 class Tracker:
@@ -173,7 +196,9 @@ class Tracker:
         self._config = config if config is not None else TrackerConfig()
         self._device = resolve_device(self._config.device)
         self._model = self._prepare_model(self._config, model)
-        self._monitor = LostMonitor(self._config.score_threshold, self._config.lost_frames)
+        self._monitor = LostMonitor(self._config.score_threshold, self._config.lost_frames,
+                                    self._config.redetect_windows > 0)
+        self._scan: RedetectScan | None = None
         self._windows: dict[int, torch.Tensor] = {}
         self._prompt = ""
         self._text_feat: torch.Tensor | None = None
@@ -229,6 +254,7 @@ class Tracker:
             done = time.perf_counter()
             self._template_crop, self._templates = crop, templates
             self._box = self._confident_box = box
+            self._scan = None
             self._warned_non_finite = False
             self._monitor.start()
             timings = {"crop": (cropped - start) * 1e3, "enhance": (done - cropped) * 1e3, "network": 0.0,
@@ -249,52 +275,43 @@ class Tracker:
                 raise RuntimeError("Tracker.update called before initialize (state is idle)")
             t0 = time.perf_counter()
             frame = validate_frame(frame)
-            height, width = frame.shape[:2]
-            cfg, size = self._config, self._model.config.search_size
-            lost = self._monitor.state is TrackState.LOST
-            source = self._confident_box if lost else self._box
-            factor = cfg.lost_search_factor if lost else cfg.search_factor
-            crop, resize_factor, pad_mask = sample_target(frame, source, factor, size)
-            brightness = crop_brightness(crop, pad_mask)
-            enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
-            search = self._to_tensor(crop)
-            t1 = time.perf_counter()
-            if enhanced:
-                search = self._model.enhance(search)
-            template = self._template(enhanced)
-            self._sync()
-            t2 = time.perf_counter()
-            out = self._model(template, search, self._text_feat)
-            self._sync()
-            t3 = time.perf_counter()
-            score_map = out["score_map"]
-            window = None if lost else self._window(score_map.shape[-1])
-            (cx, cy, w, h), score = decode_response(score_map, out["size_map"], out["offset_map"], window)
-            crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
-            if all(math.isfinite(v) for v in (score, *crop_box)):
-                predicted = damp_size(map_box_back(crop_box, source, resize_factor, size), source, cfg.size_rate)
-            else:
-                self._warn_non_finite(score, crop_box)
-                score, predicted = 0.0, source
-            predicted = clip_box(predicted, height, width, cfg.min_box_size)
-            state = self._monitor.observe(score)
-            if score >= cfg.score_threshold:
+            cfg = self._config
+            lost = self._monitor.lost
+            candidate = self._scan.candidate if lost and self._scan is not None else None
+            source = candidate or (self._confident_box if lost else self._box)
+            wide = lost and candidate is None  # the lost search: wider, and no motion prior
+            found = self._search(frame, [source], cfg.lost_search_factor if wide else cfg.search_factor,
+                                 None if wide else self._window(self._model.config.feat_size))
+            (predicted, score), enhanced = found.results[0], found.enhanced[0]
+            observed = score  # a candidate counts as found only once confirmed
+            if candidate is not None and not self._scan.confirm(predicted, score, cfg.redetect_threshold,
+                                                                cfg.redetect_confirm_frames):
+                observed = 0.0
+            state = self._monitor.observe(observed)
+            if observed >= cfg.score_threshold:
                 self._confident_box = predicted
+            searched: tuple[Box, ...] = ()
+            if state is TrackState.REDETECTING:
+                searched = self._redetect(frame, found.timings)
+            elif state is TrackState.TRACKING:
+                self._scan = None
             self._box = predicted if state is TrackState.TRACKING else self._confident_box
             enhanced_crop = None
             if want_enhanced:
-                enhanced_crop = _to_uint8_image(search) if enhanced else crop
-            t4 = time.perf_counter()
-            timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3,
-                       "post": (t4 - t3) * 1e3, "total": (t4 - t0) * 1e3}
+                enhanced_crop = _to_uint8_image(found.search[:1]) if enhanced else found.crops[0]
+            timings = {**found.timings, "total": (time.perf_counter() - t0) * 1e3}
+            timings["post"] = timings["total"] - sum(found.timings[k] for k in ("crop", "enhance", "network"))
             return TrackResult(box=self._box, score=score, state=state, enhanced=enhanced,
-                               enhanced_crop=enhanced_crop, timings_ms=timings, brightness=brightness,
-                               low_score_frames=self._monitor.low_score_frames)
+                               enhanced_crop=enhanced_crop, timings_ms=timings, brightness=found.brightness[0],
+                               low_score_frames=self._monitor.low_score_frames, searched=searched,
+                               coverage=0.0 if self._scan is None else self._scan.coverage,
+                               candidate=None if self._scan is None else self._scan.candidate)
 
     def reset(self) -> None:
         """Back to ``idle``: template and boxes dropped; the prompt is kept for the next start."""
         with self._lock:
             self._monitor.stop()
+            self._scan = None
             self._template_crop = None
             self._templates = {}
             self._box = self._confident_box = None
@@ -319,6 +336,8 @@ class Tracker:
             self._config, self._device, self._model = config, device, model
             self._monitor.score_threshold = config.score_threshold
             self._monitor.lost_frames = config.lost_frames
+            self._monitor.redetect = config.redetect_windows > 0
+            self._scan = None  # its layout and budget came from the old options; the next lost frame starts one
             if not changed:
                 return
             with torch.inference_mode():
@@ -374,6 +393,62 @@ class Tracker:
                         "misses at the previous position (warned once per track)", score, crop_box)
             self._warned_non_finite = True
 
+    def _search(self, frame: np.ndarray, sources: list[Box], factor: float,
+                window: torch.Tensor | None) -> _Searched:
+        """Crop ``factor`` x each source box, enhance the dark crops, one batched network pass, one box each."""
+        t0 = time.perf_counter()
+        cfg, size = self._config, self._model.config.search_size
+        height, width = frame.shape[:2]
+        crops, resize_factors, brightness = [], [], []
+        for source in sources:
+            crop, resize_factor, pad_mask = sample_target(frame, source, factor, size)
+            crops.append(crop)
+            resize_factors.append(resize_factor)
+            brightness.append(crop_brightness(crop, pad_mask))
+        enhanced = [should_enhance(cfg.enhance_mode, b, cfg.enhance_threshold) for b in brightness]
+        search = torch.cat([self._to_tensor(crop) for crop in crops])
+        t1 = time.perf_counter()
+        dark = [i for i, flag in enumerate(enhanced) if flag]
+        if dark:
+            search[dark] = self._model.enhance(search[dark])
+        template = torch.cat([self._template(flag) for flag in enhanced])
+        self._sync()
+        t2 = time.perf_counter()
+        text = None if self._text_feat is None else self._text_feat.expand(len(sources), -1)
+        out = self._model(template, search, text)
+        self._sync()
+        t3 = time.perf_counter()
+        results = []
+        for i, (source, resize_factor) in enumerate(zip(sources, resize_factors)):
+            maps = [out[k][i:i + 1] for k in ("score_map", "size_map", "offset_map")]
+            (cx, cy, w, h), score = decode_response(*maps, window)
+            crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
+            if all(math.isfinite(v) for v in (score, *crop_box)):
+                predicted = damp_size(map_box_back(crop_box, source, resize_factor, size), source, cfg.size_rate)
+            else:
+                self._warn_non_finite(score, crop_box)
+                score, predicted = 0.0, source
+            results.append((clip_box(predicted, height, width, cfg.min_box_size), score))
+        timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3}
+        return _Searched(results, enhanced, brightness, crops, search, timings)
+
+    def _redetect(self, frame: np.ndarray, timings: dict[str, float]) -> tuple[Box, ...]:
+        """This frame's share of the whole-frame search (none while a candidate awaits confirmation); its
+        stage times are added to ``timings``. Returns the windows searched."""
+        cfg = self._config
+        if self._scan is None:
+            self._scan = RedetectScan(frame.shape[0], frame.shape[1], self._confident_box, cfg.lost_search_factor,
+                                      cfg.redetect_windows)
+        if self._scan.candidate is not None:
+            return ()
+        sources = self._scan.next_sources()
+        found = self._search(frame, sources, cfg.lost_search_factor, None)
+        for stage, ms in found.timings.items():
+            timings[stage] += ms
+        box, score = max(found.results, key=lambda result: result[1])
+        self._scan.propose(box, score, cfg.redetect_threshold)
+        return tuple(self._scan.window(source) for source in sources)
+
     def _window(self, size: int) -> torch.Tensor:
         if size not in self._windows:
             self._windows[size] = hann2d(size, self._device)
@@ -383,6 +458,18 @@ class Tracker:
         """Make stage timings honest on CUDA, where kernels run asynchronously."""
         if self._device.type == "cuda":
             torch.cuda.synchronize(self._device)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Searched:
+    """What one batched search returns: per crop the (box, score), enhancer decision, brightness and crop."""
+
+    results: list[tuple[Box, float]]
+    enhanced: list[bool]
+    brightness: list[float]
+    crops: list[np.ndarray]
+    search: torch.Tensor
+    timings: dict[str, float]
 
 
 def _check_in_frame(box: Box, height: int, width: int) -> Box:

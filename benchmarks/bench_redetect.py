@@ -1,0 +1,167 @@
+"""Global re-detection on generated night flights: AUC, frames to recovery, false recoveries, live rate.
+
+    .venv/bin/python benchmarks/bench_redetect.py [--seeds 910000:910008] [--frames 200] [--fps 10] \
+        [--windows 0 2] [--ablate-language] [--no-out-of-view] [--threads N]
+
+Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
+of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
+flight's prompt, once per ``--windows`` budget (0 = re-detection off). ``--ablate-language`` adds each
+budget > 0 without the prompt (template only). Reported per configuration, over all flights:
+
+* AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
+* frames to recovery: per reappearance (the first visible frame after the target was out of view, or
+  after the canopy hid it, visibility < 0.05 -> >= 0.5), the frames until the state is ``tracking`` with IoU
+  > 0.3; median over events, a never-recovered event counts as infinite;
+* false recoveries: the state turning to ``tracking`` on a box with IoU <= 0.1 with the target (or while
+  it is out of view), and how many of them sit on a look-alike (IoU > 0.3 with one);
+* candidates: re-detection proposals on the target / on a look-alike / elsewhere (the prompt ablation);
+* ``Tracker.update`` mean ms on frames in the ``tracking`` and ``redetecting`` states (the live rate).
+
+Test seeds only (910000+); training used 1000-1039 and 2000-2079, validation 900200-900205.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+from dataclasses import dataclass, field
+
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
+
+prepare_environment()  # before torch is imported, as the commands do
+import numpy as np  # noqa: E402
+
+from mambatrack_ros.evaluation.metrics import iou, ope_scores  # noqa: E402
+from mambatrack_ros.model.checkpoint import load_checkpoint  # noqa: E402
+from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene  # noqa: E402
+from mambatrack_ros.tracking import Tracker, TrackerConfig, TrackState  # noqa: E402
+
+RECOVERED_IOU, FALSE_IOU, DISTRACTOR_IOU = 0.3, 0.1, 0.3
+
+
+@dataclass
+class Tally:
+    """One configuration over all flights."""
+
+    aucs: list[float] = field(default_factory=list)
+    recovery: list[float] = field(default_factory=list)
+    false_recoveries: int = 0
+    false_on_distractor: int = 0
+    candidates: dict[str, int] = field(default_factory=lambda: {"target": 0, "look-alike": 0, "elsewhere": 0})
+    ms: dict[str, list[float]] = field(default_factory=lambda: {"tracking": [], "redetecting": []})
+
+
+def overlaps(box, boxes: np.ndarray) -> np.ndarray:
+    """IoU of one box with each row of ``boxes`` (NaN rows give 0)."""
+    rows = np.nan_to_num(np.asarray(boxes, float).reshape(-1, 4))
+    return iou(np.repeat(np.asarray(box, float)[None], len(rows), 0), rows)
+
+
+def reappearances(gt: np.ndarray, visibility: np.ndarray) -> list[int]:
+    """First visible frames after the target was out of view or fully hidden by the canopy."""
+    events, hidden = [], False
+    for i in range(1, len(gt)):
+        if np.isnan(gt[i, 0]) or visibility[i] < 0.05:
+            hidden = True
+        elif hidden and visibility[i] >= 0.5:
+            events.append(i)
+            hidden = False
+    return events
+
+
+def track_flight(tracker: Tracker, scene: NightFlightScene, frames: list[np.ndarray], prompt: str,
+                 tally: Tally) -> None:
+    gt, distractors = scene.boxes, scene.distractor_boxes()
+    tracker.reset()
+    tracker.initialize(frames[0], tuple(gt[0]), prompt=prompt)
+    boxes, states, previous, candidate = [tuple(gt[0])], [TrackState.TRACKING], TrackState.TRACKING, None
+    for i in range(1, len(frames)):
+        result = tracker.update(frames[i])
+        boxes.append(result.box)
+        states.append(result.state)
+        if str(result.state) in tally.ms:
+            tally.ms[str(result.state)].append(result.timings_ms["total"])
+        on_target = not np.isnan(gt[i, 0]) and overlaps(result.box, gt[i])[0] > FALSE_IOU
+        if previous is not TrackState.TRACKING and result.state is TrackState.TRACKING and not on_target:
+            tally.false_recoveries += 1
+            tally.false_on_distractor += bool((overlaps(result.box, distractors[:, i]) > DISTRACTOR_IOU).any())
+        if result.candidate is not None and candidate is None:
+            if not np.isnan(gt[i, 0]) and overlaps(result.candidate, gt[i])[0] > RECOVERED_IOU:
+                tally.candidates["target"] += 1
+            elif (overlaps(result.candidate, distractors[:, i]) > DISTRACTOR_IOU).any():
+                tally.candidates["look-alike"] += 1
+            else:
+                tally.candidates["elsewhere"] += 1
+        previous, candidate = result.state, result.candidate
+    pred = np.array(boxes)
+    tally.aucs.append(ope_scores(pred, gt).auc)
+    hits = np.array([s is TrackState.TRACKING for s in states]) & (np.nan_to_num(iou(pred, np.nan_to_num(gt)))
+                                                                  > RECOVERED_IOU)
+    for start in reappearances(gt, scene.visibility):
+        later = np.flatnonzero(hits[start:])
+        tally.recovery.append(float(later[0]) if later.size else float("inf"))
+
+
+def row(label: str, tally: Tally, baseline: Tally | None) -> str:
+    auc = statistics.fmean(tally.aucs)
+    delta = "" if baseline is None else f"{auc - statistics.fmean(baseline.aucs):+.3f}"
+    rec = tally.recovery
+    recovered = sum(np.isfinite(rec))
+    median = statistics.median(rec) if rec else float("nan")
+    ms = {k: (f"{statistics.fmean(v):.0f}" if v else "-") for k, v in tally.ms.items()}
+    c = tally.candidates
+    return (f"| {label} | {auc:.3f} | {delta} | {recovered}/{len(rec)} | {median:g} | "
+            f"{tally.false_recoveries} ({tally.false_on_distractor}) | {c['target']} / {c['look-alike']} / "
+            f"{c['elsewhere']} | {ms['tracking']} | {ms['redetecting']} |")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--seeds", default="910000:910008", help="FIRST:END (end excluded)")
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--fps", type=float, default=10.0)
+    parser.add_argument("--windows", type=int, nargs="+", default=[0, 2], help="redetect_windows budgets")
+    parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
+    parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
+    parser.add_argument("--ablate-language", action="store_true", help="also each budget > 0 without the prompt")
+    parser.add_argument("--no-out-of-view", action="store_true", help="flights without the look-away")
+    parser.add_argument("--checkpoint", default="tiny")
+    add_threads_argument(parser)
+    args = parser.parse_args()
+    threads = apply_threads(args.threads)
+    first, _, end = args.seeds.partition(":")
+    seeds = range(int(first), int(end) if end else int(first) + 1)
+    flight = NightFlightConfig(num_frames=args.frames, fps=args.fps, target="vehicle", num_distractors=3,
+                               out_of_view=not args.no_out_of_view)
+    configs = [(f"redetect {n}" if n else "off", n, True) for n in args.windows]
+    if args.ablate_language:
+        configs += [(f"redetect {n}, no prompt", n, False) for n in args.windows if n]
+    model = load_checkpoint(args.checkpoint)
+    trackers = {label: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
+                                             redetect_threshold=args.threshold,
+                                             redetect_confirm_frames=args.confirm), model=model)
+                for label, n, _ in configs}
+    tallies = {label: Tally() for label, _, _ in configs}
+    for seed in seeds:
+        scene = NightFlightScene(flight, seed)
+        frames = [scene.render(i) for i in range(len(scene))]
+        for label, _, language in configs:
+            track_flight(trackers[label], scene, frames, scene.prompt if language else "", tallies[label])
+        print(f"{scene.name}: " + ", ".join(f"{k} {t.aucs[-1]:.3f}" for k, t in tallies.items()),
+              file=sys.stderr, flush=True)
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
+          f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, {threads} threads, "
+          f"load average {load}\n")
+    print("| configuration | AUC | vs off | recovered | median frames to recovery | false recoveries (on a "
+          "look-alike) | candidates target / look-alike / elsewhere | ms tracking | ms redetecting |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    baseline = tallies.get("off")
+    for label, _, _ in configs:
+        print(row(label, tallies[label], None if label == "off" else baseline))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""Global re-detection while the target is lost: the frame tiled in search windows, a few searched per frame.
+
+The lost search (``lost_search_factor`` around the last confident box) never finds a target that comes back
+elsewhere in the frame. Long-term trackers (LTMU, SiamRPN++-LT) search the whole frame instead; on a CPU
+that costs one network pass per window, so here the windows are searched round-robin, a fixed budget per
+frame, nearest to where the target was lost first. The best window of a frame becomes a candidate when its
+score passes the threshold; the track resumes only after the candidate scores again on the next frame(s),
+searched as a normal tracking crop around it, so a look-alike seen once does not take the track.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mambatrack_ros.tracking.crops import Box
+
+OVERLAP = 1.0 / 3.0
+"""Share of a window's side its neighbours overlap: every point of the frame lies at least 1/6 side inside
+some window, so a target (1/6 of the side at the default 6x) lies whole in at least one window."""
+_MASK_STEP = 8  # pixels per cell of the coverage mask
+
+
+def window_centres(height: int, width: int, side: float, overlap: float = OVERLAP) -> np.ndarray:
+    """``[K, 2]`` (x, y) centres of square windows of ``side`` pixels tiling a ``height`` x ``width`` frame.
+
+    Windows on the edge touch the border; the rest are spread evenly with a step of at most
+    ``side * (1 - overlap)``. A frame axis shorter than ``side`` gets one window centred on it.
+    """
+    if side <= 0 or not 0 <= overlap < 1:
+        raise ValueError(f"window side must be > 0 and overlap in [0, 1), got side={side}, overlap={overlap}")
+    step = side * (1.0 - overlap)
+
+    def axis(extent: int) -> np.ndarray:
+        if extent <= side:
+            return np.array([extent / 2.0])
+        count = math.ceil((extent - side) / step - 1e-9) + 1
+        return np.linspace(side / 2.0, extent - side / 2.0, count)
+
+    xs, ys = np.meshgrid(axis(width), axis(height))
+    return np.stack([xs.ravel(), ys.ravel()], axis=1)
+
+
+class RedetectScan:
+    """One loss episode: the window layout, the round-robin cursor, the coverage and the pending candidate.
+
+    ``box`` is the last confident box: its size fixes the windows' scale (``side = factor * sqrt(w * h)``)
+    and its centre the order (nearest windows first).
+    """
+
+    def __init__(self, height: int, width: int, box: Box, factor: float, windows_per_frame: int) -> None:
+        if windows_per_frame < 1:
+            raise ValueError(f"windows_per_frame must be >= 1, got {windows_per_frame}")
+        self.height, self.width = height, width
+        self.target_size = (box[2], box[3])
+        self.side = factor * math.sqrt(box[2] * box[3])
+        centres = window_centres(height, width, self.side)
+        here = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
+        self.centres = centres[np.argsort(np.hypot(*(centres - here).T), kind="stable")]
+        self.windows_per_frame = windows_per_frame
+        self._cursor = 0
+        self._covered = np.zeros((-(-height // _MASK_STEP), -(-width // _MASK_STEP)), bool)
+        self.candidate: Box | None = None
+        self.confirmed_frames = 0
+
+    def __len__(self) -> int:
+        return len(self.centres)
+
+    @property
+    def coverage(self) -> float:
+        """Share of the frame searched by the windows since the loss began, in [0, 1]."""
+        return float(self._covered.mean())
+
+    def next_sources(self) -> list[Box]:
+        """This frame's windows as target-sized boxes at their centres (``sample_target`` with the factor
+        then crops exactly the window); the cursor wraps, so the frame is searched again and again."""
+        count = min(self.windows_per_frame, len(self.centres))
+        picks = [(self._cursor + k) % len(self.centres) for k in range(count)]
+        self._cursor = (self._cursor + count) % len(self.centres)
+        w, h = self.target_size
+        sources = [(float(cx - w / 2.0), float(cy - h / 2.0), w, h) for cx, cy in self.centres[picks]]
+        for source in sources:
+            self._mark(source)
+        return sources
+
+    def window(self, source: Box) -> Box:
+        """The square (x, y, side, side) in frame pixels that a window source box stands for."""
+        cx, cy = source[0] + source[2] / 2.0, source[1] + source[3] / 2.0
+        return (cx - self.side / 2.0, cy - self.side / 2.0, self.side, self.side)
+
+    def propose(self, box: Box, score: float, threshold: float) -> bool:
+        """The best window of this frame: a candidate when ``score`` reaches ``threshold``."""
+        if score >= threshold:
+            self.candidate, self.confirmed_frames = box, 0
+            return True
+        return False
+
+    def confirm(self, box: Box, score: float, threshold: float, frames_needed: int) -> bool:
+        """The candidate searched again this frame: True once it has scored ``frames_needed`` times in a
+        row (the track resumes at ``box``); a miss drops it and the scan goes on."""
+        if self.candidate is None:
+            raise RuntimeError("RedetectScan.confirm without a candidate")
+        if score < threshold:
+            self.candidate, self.confirmed_frames = None, 0
+            return False
+        self.candidate, self.confirmed_frames = box, self.confirmed_frames + 1
+        return self.confirmed_frames >= frames_needed
+
+    def _mark(self, source: Box) -> None:
+        x, y, side, _ = self.window(source)
+        r0, r1 = max(0, int(y // _MASK_STEP)), max(0, math.ceil((y + side) / _MASK_STEP))
+        c0, c1 = max(0, int(x // _MASK_STEP)), max(0, math.ceil((x + side) / _MASK_STEP))
+        self._covered[r0:r1, c0:c1] = True
