@@ -6,7 +6,7 @@
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
 flight's prompt, once per ``--windows`` budget (0 = re-detection off). ``--ablate-language`` adds each
-budget > 0 without the prompt (template only). Reported per configuration, over all flights:
+budget without the prompt (template only). Reported per configuration, over all flights:
 
 * AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
 * frames to recovery: per reappearance (the first visible frame after the target was out of view, or
@@ -124,7 +124,7 @@ def main() -> int:
     parser.add_argument("--windows", type=int, nargs="+", default=[0, 2], help="redetect_windows budgets")
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
-    parser.add_argument("--ablate-language", action="store_true", help="also each budget > 0 without the prompt")
+    parser.add_argument("--ablate-language", action="store_true", help="also each budget without the prompt")
     parser.add_argument("--no-out-of-view", action="store_true", help="flights without the look-away")
     parser.add_argument("--checkpoint", default="tiny")
     add_threads_argument(parser)
@@ -136,7 +136,7 @@ def main() -> int:
                                out_of_view=not args.no_out_of_view)
     configs = [(f"redetect {n}" if n else "off", n, True) for n in args.windows]
     if args.ablate_language:
-        configs += [(f"redetect {n}, no prompt", n, False) for n in args.windows if n]
+        configs += [(f"redetect {n}, no prompt" if n else "off, no prompt", n, False) for n in args.windows]
     model = load_checkpoint(args.checkpoint)
     trackers = {label: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
                                              redetect_threshold=args.threshold,
@@ -157,9 +157,9 @@ def main() -> int:
     print("| configuration | AUC | vs off | recovered | median frames to recovery | false recoveries (on a "
           "look-alike) | candidates target / look-alike / elsewhere | ms tracking | ms redetecting |")
     print("|---|---|---|---|---|---|---|---|---|")
-    baseline = tallies.get("off")
-    for label, _, _ in configs:
-        print(row(label, tallies[label], None if label == "off" else baseline))
+    for label, n, language in configs:  # each against re-detection off with the same prompt use
+        baseline = tallies.get("off" if language else "off, no prompt")
+        print(row(label, tallies[label], None if n == 0 else baseline))
     return 0
 
 

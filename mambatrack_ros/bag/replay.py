@@ -323,7 +323,7 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
     result = out.result
     if result is not None:
         summary.tracked += result.state is TrackState.TRACKING
-        summary.lost += result.state is TrackState.LOST
+        summary.lost += result.state.is_lost
         summary.enhanced += bool(result.enhanced)
     if writer is not None:
         t0 = time.perf_counter()
@@ -360,12 +360,18 @@ def add_tracker_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--enhance-mode", default=TrackerConfig.enhance_mode, choices=("auto", "always", "never"))
     g.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold)
     g.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames)
+    g.add_argument("--redetect-windows", type=int, default=TrackerConfig.redetect_windows,
+                   help="while lost, windows of the whole frame searched per frame (0 = off)")
+    g.add_argument("--redetect-threshold", type=float, default=TrackerConfig.redetect_threshold)
+    g.add_argument("--redetect-confirm-frames", type=int, default=TrackerConfig.redetect_confirm_frames)
     add_threads_argument(g)
 
 
 def tracker_config_from(args: argparse.Namespace) -> TrackerConfig:
     return TrackerConfig(checkpoint=args.checkpoint, device=args.device, enhance_mode=args.enhance_mode,
-                         score_threshold=args.score_threshold, lost_frames=args.lost_frames)
+                         score_threshold=args.score_threshold, lost_frames=args.lost_frames,
+                         redetect_windows=args.redetect_windows, redetect_threshold=args.redetect_threshold,
+                         redetect_confirm_frames=args.redetect_confirm_frames)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,9 +2,10 @@
 
 Specs (``parse_tracker_spec``):
 
-* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,language=on|off][,device=auto|cpu|cuda][,name=LABEL]``
-  — ours; CHECKPOINT is a preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path;
-  ``language=off`` ignores the sequences' prompts (the no-language ablation).
+* ``mambatrack[:CHECKPOINT][,enhance=auto|always|never][,language=on|off][,redetect=N[:THRESHOLD[:CONFIRM]]]
+  [,device=auto|cpu|cuda][,name=LABEL]`` — ours; CHECKPOINT is a preset name (``tiny``, ``paper``: the
+  committed weights) or a ``.pt`` path; ``language=off`` ignores the sequences' prompts (the no-language
+  ablation); ``redetect`` sets ``redetect_windows``, ``redetect_threshold``, ``redetect_confirm_frames``.
 * ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack v2 ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
 * ``nano3[:DIR]`` — NanoTrack v3 (``nanotrack3.NanoTrack3``, onnxruntime) with the ONNX pair and
@@ -54,6 +55,7 @@ class TrackerSpec:
     device: str = "auto"
     label: str = ""
     language: bool = True
+    redetect: str = ""  # N[:THRESHOLD[:CONFIRM]], see redetect_options; "" = the tracker's defaults
 
     @property
     def name(self) -> str:
@@ -63,7 +65,7 @@ class TrackerSpec:
         if self.kind == "mambatrack":
             ckpt = Path(self.target or "tiny").stem
             return (f"MambaTrack-{ckpt}" + ("" if self.enhance == "auto" else f"-enh_{self.enhance}")
-                    + ("" if self.language else "-nolang"))
+                    + ("" if self.language else "-nolang") + (f"-redetect{self.redetect}" if self.redetect else ""))
         if self.kind == "results":
             return Path(self.target).name
         return {"nano": "NanoTrack", "nano3": "NanoTrack-v3", "mil": "MIL", "csrt": "CSRT", "kcf": "KCF"}[self.kind]
@@ -84,23 +86,39 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
     if kind not in ("mambatrack", "results", "nano3", *_OPENCV_KINDS):
         raise ValueError(f"tracker spec {text!r}: unknown tracker {kind!r}; expected mambatrack[:CKPT], "
                          "nano[:DIR], nano3[:DIR], mil, csrt, kcf or results:DIR")
-    values = {"enhance": "auto", "device": "auto", "name": "", "language": "on"}
+    values = {"enhance": "auto", "device": "auto", "name": "", "language": "on", "redetect": ""}
     for opt in options:
         key, sep, value = opt.partition("=")
         if not sep or key not in values:
             raise ValueError(f"tracker spec {text!r}: bad option {opt!r}; expected enhance=, language=, "
-                             "device= or name=")
+                             "redetect=, device= or name=")
         values[key] = value
     if values["enhance"] not in _ENHANCE:
         raise ValueError(f"tracker spec {text!r}: enhance must be one of {_ENHANCE}, got {values['enhance']!r}")
     if values["language"] not in ("on", "off"):
         raise ValueError(f"tracker spec {text!r}: language must be on or off, got {values['language']!r}")
+    try:
+        redetect_options(values["redetect"])
+    except ValueError as err:
+        raise ValueError(f"tracker spec {text!r}: {err}") from None
     if kind == "results" and not target:
         raise ValueError(f"tracker spec {text!r}: results needs a folder, e.g. results:runs/SiamAPN")
     if kind in _NANO_DIR_ENV and not target:
         target = os.environ.get(_NANO_DIR_ENV[kind][0], "")
     return TrackerSpec(kind, target, values["enhance"], values["device"], values["name"],
-                       values["language"] == "on")
+                       values["language"] == "on", values["redetect"])
+
+
+def redetect_options(text: str) -> dict[str, int | float]:
+    """``N[:THRESHOLD[:CONFIRM]]`` -> the TrackerConfig re-detection fields it sets ("" sets none)."""
+    parts = text.split(":") if text else []
+    fields = (("redetect_windows", int), ("redetect_threshold", float), ("redetect_confirm_frames", int))
+    if len(parts) > len(fields):
+        raise ValueError(f"redetect must be N[:THRESHOLD[:CONFIRM]], got {text!r}")
+    try:
+        return {name: kind(part) for (name, kind), part in zip(fields, parts)}
+    except ValueError:
+        raise ValueError(f"redetect must be N[:THRESHOLD[:CONFIRM]] (integer, number, integer), got {text!r}") from None
 
 
 def nanotrack_files(folder: str | Path, kind: str = "nano") -> tuple[Path, Path]:
@@ -193,7 +211,7 @@ class MambaTrackRunner:
         from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig  # torch only where it is needed
 
         self._tracker = Tracker(TrackerConfig(checkpoint=spec.target or "tiny", device=spec.device,
-                                              enhance_mode=spec.enhance))
+                                              enhance_mode=spec.enhance, **redetect_options(spec.redetect)))
         self._language = spec.language
 
     def initialize(self, frame: np.ndarray, box: Box, prompt: str = "") -> None:
@@ -230,6 +248,8 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        if spec.redetect:  # only when set, so results run before the option existed still resume
+            out["redetect"] = spec.redetect
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()
@@ -245,7 +265,11 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
 
 def check_available(spec: TrackerSpec) -> None:
     """Fail fast in the parent process (missing ONNX files or packages, missing contrib, missing results folder)."""
-    if spec.kind in _OPENCV_KINDS:
+    if spec.kind == "mambatrack" and spec.redetect:
+        from mambatrack_ros.tracking.tracker import TrackerConfig
+
+        TrackerConfig(**redetect_options(spec.redetect))  # the ranges, before any worker starts
+    elif spec.kind in _OPENCV_KINDS:
         _opencv_factory(spec)
     elif spec.kind == "nano3":
         NanoTrackConfig.from_yaml(nanotrack3_files(spec.target)[2])

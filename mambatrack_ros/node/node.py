@@ -111,6 +111,7 @@ class MambaTrackNode(LifecycleNode):
         self._last_state = TrackState.IDLE
         self._last_score: float | None = None
         self._last_enhanced = False
+        self._last_search = (0, 0.0)  # (frames lost, share of the frame re-detection has searched)
         self._threads = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
@@ -183,7 +184,7 @@ class MambaTrackNode(LifecycleNode):
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Free the model; pending commands go with it."""
         self._pipeline, self._settings, self._mailbox = None, None, Mailbox()
-        self._last_state, self._last_score = TrackState.IDLE, None
+        self._last_state, self._last_score, self._last_search = TrackState.IDLE, None, (0, 0.0)
         if self._managed:
             self.get_logger().info("cleaned up: model freed")
         return TransitionCallbackReturn.SUCCESS
@@ -341,15 +342,19 @@ class MambaTrackNode(LifecycleNode):
             level, message = "error", f"worker error: {self._stats.last_error}"
         elif not enabled:
             level, message = "ok", "disabled"
-        elif state is TrackState.LOST or window.rejected:
+        elif state.is_lost or window.rejected:
             level = "warn"
-            message = "target lost" if state is TrackState.LOST else f"{window.rejected} images rejected"
+            message = {TrackState.LOST: "target lost",
+                       TrackState.REDETECTING: f"target lost {self._last_search[0]} frames: re-detecting, "
+                                               f"{self._last_search[1]:.0%} of the frame searched"
+                       }.get(state, f"{window.rejected} images rejected")
         else:
             level, message = "ok", "tracking" if state is TrackState.TRACKING else "idle: waiting for init_roi"
         values = {
             "state": str(state), "enabled": enabled, "track_id": self._pipeline.track_id,
             "prompt": self._pipeline.prompt, "score": "" if self._last_score is None else self._last_score,
             "enhancer": "on" if self._last_enhanced else "off", "device": self._pipeline.device,
+            "frames_lost": self._last_search[0], "redetect_coverage": self._last_search[1],
             "rate_hz": window.processed / window.seconds if window.seconds > 0 else 0.0,
             "input_rate_hz": window.received / window.seconds if window.seconds > 0 else 0.0,
             "latency_ms_mean": sum(lat) / len(lat) if lat else "",
@@ -390,7 +395,7 @@ class MambaTrackNode(LifecycleNode):
     def _apply_commands(self, work: Work) -> None:
         if work.reset:
             self._pipeline.reset()
-            self._last_state, self._last_score = TrackState.IDLE, None
+            self._last_state, self._last_score, self._last_search = TrackState.IDLE, None, (0, 0.0)
         if work.prompt is not None and self._pipeline.on_prompt(work.prompt):
             self.get_logger().info(f"prompt set: {self._pipeline.prompt!r}")
         if work.roi is not None:
@@ -422,3 +427,5 @@ class MambaTrackNode(LifecycleNode):
         self._last_state = state
         self._last_score = None if result is None else result.score
         self._last_enhanced = bool(result is not None and result.enhanced)
+        lost = result is not None and result.state.is_lost
+        self._last_search = (result.low_score_frames, result.coverage) if lost else (0, 0.0)

@@ -26,6 +26,9 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "score_threshold": (_TRACKER.score_threshold, "Tracker confidence in [0, 1] below which a frame counts as a miss."),
     "lost_frames": (_TRACKER.lost_frames, "Consecutive misses after which the target is reported lost (>= 1)."),
     "size_rate": (_TRACKER.size_rate, "Share of the predicted box-size change applied per frame, in (0, 1]; 1 = none damped."),
+    "redetect_windows": (_TRACKER.redetect_windows, "While lost, windows of the whole frame searched per frame; 0 = off."),
+    "redetect_threshold": (_TRACKER.redetect_threshold, "Score in [0, 1], >= score_threshold, that re-detection needs."),
+    "redetect_confirm_frames": (_TRACKER.redetect_confirm_frames, "Frames a re-detected target must score again (>= 1)."),
     "image_reliability": ("best_effort", "QoS reliability of image subscriptions: best_effort or reliable."),
     "subscribe_compressed": (False, "Also subscribe to image/compressed (sensor_msgs/CompressedImage)."),
     "initial_roi": ([0.0, 0.0, 0.0, 0.0], "x, y, w, h in pixels to start on the first frame; all zero = none."),
@@ -39,7 +42,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
                    "is not PASSIVE). Read at start only."),
 }
 TRACKER_FIELDS = ("checkpoint", "preset", "device", "enhance_mode", "enhance_threshold", "score_threshold",
-                  "lost_frames", "size_rate")
+                  "lost_frames", "size_rate", "redetect_windows", "redetect_threshold", "redetect_confirm_frames")
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,10 @@ def settings_from_values(values: dict[str, Any]) -> NodeSettings:
             checkpoint=_string(values, "checkpoint"), preset=_string(values, "preset"),
             device=_string(values, "device"), enhance_mode=_string(values, "enhance_mode"),
             enhance_threshold=_number(values, "enhance_threshold"), score_threshold=_number(values, "score_threshold"),
-            lost_frames=_integer(values, "lost_frames", 1), size_rate=_number(values, "size_rate"))
+            lost_frames=_integer(values, "lost_frames", 1), size_rate=_number(values, "size_rate"),
+            redetect_windows=_integer(values, "redetect_windows", 0),
+            redetect_threshold=_number(values, "redetect_threshold"),
+            redetect_confirm_frames=_integer(values, "redetect_confirm_frames", 1))
     except ValueError as err:
         raise ValueError(str(err).replace("TrackerConfig.", "parameter ")) from None
     max_prompt = _integer(values, "max_prompt_length", 1)

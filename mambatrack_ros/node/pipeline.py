@@ -171,7 +171,9 @@ class TrackingPipeline:
         if want_debug:
             picture = draw_overlay(frame, None if result is None else result.box, str(self.state),
                                    None if result is None else result.score, self.prompt, self.track_id,
-                                   bool(result is not None and result.enhanced))
+                                   bool(result is not None and result.enhanced),
+                                   () if result is None else result.searched,
+                                   0.0 if result is None else result.coverage)
             debug = rgb_to_image(picture, header)
         t3 = time.perf_counter()
         timings = {"decode": (t1 - t0) * 1e3, "track": (t2 - t1) * 1e3, "outputs": (t3 - t2) * 1e3}

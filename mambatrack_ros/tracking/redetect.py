@@ -16,8 +16,9 @@ import numpy as np
 from mambatrack_ros.tracking.crops import Box
 
 OVERLAP = 1.0 / 3.0
-"""Share of a window's side its neighbours overlap: every point of the frame lies at least 1/6 side inside
-some window, so a target (1/6 of the side at the default 6x) lies whole in at least one window."""
+"""Share of a window's side its neighbours overlap: a point between neighbouring centres lies at least 1/6
+side inside one of them, so a target (1/6 of the side at the default 6x) lies whole in at least one window;
+the outermost windows reach the frame's border."""
 _MASK_STEP = 8  # pixels per cell of the coverage mask
 
 

@@ -21,6 +21,11 @@ class TrackState(str, enum.Enum):
     def __str__(self) -> str:
         return self.value
 
+    @property
+    def is_lost(self) -> bool:
+        """Lost, whether or not the whole frame is being searched."""
+        return self in (TrackState.LOST, TrackState.REDETECTING)
+
 
 class LostMonitor:
     """Counts consecutive frames with ``score < score_threshold`` and derives the state from the count.
@@ -57,7 +62,3 @@ class LostMonitor:
             if self.low_score_frames >= self.lost_frames:
                 self.state = TrackState.REDETECTING if self.redetect else TrackState.LOST
         return self.state
-
-    @property
-    def lost(self) -> bool:
-        return self.state in (TrackState.LOST, TrackState.REDETECTING)

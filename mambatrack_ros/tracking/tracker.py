@@ -276,7 +276,7 @@ class Tracker:
             t0 = time.perf_counter()
             frame = validate_frame(frame)
             cfg = self._config
-            lost = self._monitor.lost
+            lost = self._monitor.state.is_lost
             candidate = self._scan.candidate if lost and self._scan is not None else None
             source = candidate or (self._confident_box if lost else self._box)
             wide = lost and candidate is None  # the lost search: wider, and no motion prior
