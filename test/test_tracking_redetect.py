@@ -49,6 +49,7 @@ def test_scan_goes_round_robin_nearest_first_and_covers_the_frame():
         sources = scan.next_sources()
         assert len(sources) <= 3 and all(s[2:] == (24.0, 24.0) for s in sources)
         seen += [(s[0] + 12.0, s[1] + 12.0) for s in sources]
+        assert scan.search(sources) == tuple(scan.window(s) for s in sources)
         coverage.append(scan.coverage)
     assert coverage[0] == 0.0 and coverage[-1] == 1.0 and np.all(np.diff(coverage) >= 0)
     seen += [(s[0] + 12.0, s[1] + 12.0) for s in scan.next_sources()]
@@ -145,10 +146,11 @@ def test_lost_target_is_found_again_anywhere_in_the_frame_after_confirmation():
     net = ColourSpotNet()
     tracker = spot_tracker(net, redetect_windows=3)
     lost = lose(tracker)
-    assert [r.state for r in lost] == [TrackState.TRACKING, TrackState.REDETECTING]
-    assert len(lost[-1].searched) == 3 and net.forwards[-2:] == [1, 3], "the lost search, then one batch"
+    assert [r.state for r in lost] == [TrackState.TRACKING, TrackState.REDETECTING] and not lost[-1].searched
     away = (560.0, 300.0)  # far outside the lost search (6x around the last box)
-    results = []
+    results = [tracker.update(frame_with())]
+    assert len(results[0].searched) == 4 and net.forwards[-1] == 4, "the lost search and 3 windows, batched"
+    assert results[0].searched[0] == tracker._scan.window(lost[-1].box), "the lost search comes first"
     while not results or results[-1].state is not TrackState.TRACKING:
         results.append(tracker.update(frame_with(("red", *away))))
         assert len(results) <= 20, "not found again"
@@ -160,7 +162,7 @@ def test_lost_target_is_found_again_anywhere_in_the_frame_after_confirmation():
                for x, y, s, _ in found.searched), "found in one of the windows searched on that frame"
     assert confirmed.searched == () and confirmed.coverage == 0.0 and iou(confirmed.box, (*away, SIDE, SIDE)) > 0.5
     coverage = [lost[-1].coverage] + [r.coverage for r in results[:-1]]
-    assert np.all(np.diff(coverage) >= 0) and 0 < coverage[0] < coverage[-1] <= 1
+    assert coverage[0] == 0 and np.all(np.diff(coverage) > 0) and coverage[-1] <= 1
     assert all(0 <= x and 0 <= y and x + s <= W + 1 and y + s <= H + 1 or s > min(H, W)
                for r in results for x, y, s, _ in r.searched)
 
@@ -175,8 +177,9 @@ def test_a_look_alike_seen_once_does_not_take_the_track():
     flash = tracker.update(frame_with(("red", 500.0, 250.0)))
     assert flash.state is TrackState.REDETECTING and flash.candidate is not None
     gone = tracker.update(frame_with())
-    assert gone.state is TrackState.REDETECTING and gone.candidate is None and gone.searched, "scanning again"
+    assert gone.state is TrackState.REDETECTING and gone.candidate is None
     assert gone.box == flash.box == last.box, "still the last confident box"
+    assert tracker.update(frame_with()).searched, "scanning again"
 
 
 @pytest.mark.parametrize("blue_at,red_at", [((560.0, 300.0), (300.0, 200.0)), ((300.0, 200.0), (560.0, 300.0))])

@@ -3,9 +3,10 @@
 The lost search (``lost_search_factor`` around the last confident box) never finds a target that comes back
 elsewhere in the frame. Long-term trackers (LTMU, SiamRPN++-LT) search the whole frame instead; on a CPU
 that costs one network pass per window, so here the windows are searched round-robin, a fixed budget per
-frame, nearest to where the target was lost first. The best window of a frame becomes a candidate when its
-score passes the threshold; the track resumes only after the candidate scores again on the next frame(s),
-searched as a normal tracking crop around it, so a look-alike seen once does not take the track.
+frame, nearest to where the target was lost first, batched with the lost search around the last confident
+box. The best of a frame's crops becomes a candidate when its score passes the threshold; the track
+resumes only after the candidate scores again on the next frame(s), searched as a normal tracking crop
+around it, so a look-alike seen once does not take the track.
 """
 from __future__ import annotations
 
@@ -79,10 +80,17 @@ class RedetectScan:
         picks = [(self._cursor + k) % len(self.centres) for k in range(count)]
         self._cursor = (self._cursor + count) % len(self.centres)
         w, h = self.target_size
-        sources = [(float(cx - w / 2.0), float(cy - h / 2.0), w, h) for cx, cy in self.centres[picks]]
-        for source in sources:
-            self._mark(source)
-        return sources
+        return [(float(cx - w / 2.0), float(cy - h / 2.0), w, h) for cx, cy in self.centres[picks]]
+
+    def search(self, sources: list[Box]) -> tuple[Box, ...]:
+        """Record target-sized ``sources`` (the windows, and the lost search around the last box) as searched
+        this frame: they count towards ``coverage``; returns their windows."""
+        windows = tuple(self.window(source) for source in sources)
+        for x, y, side, _ in windows:
+            r0, r1 = max(0, int(y // _MASK_STEP)), max(0, math.ceil((y + side) / _MASK_STEP))
+            c0, c1 = max(0, int(x // _MASK_STEP)), max(0, math.ceil((x + side) / _MASK_STEP))
+            self._covered[r0:r1, c0:c1] = True
+        return windows
 
     def window(self, source: Box) -> Box:
         """The square (x, y, side, side) in frame pixels that a window source box stands for."""
@@ -106,9 +114,3 @@ class RedetectScan:
             return False
         self.candidate, self.confirmed_frames = box, self.confirmed_frames + 1
         return self.confirmed_frames >= frames_needed
-
-    def _mark(self, source: Box) -> None:
-        x, y, side, _ = self.window(source)
-        r0, r1 = max(0, int(y // _MASK_STEP)), max(0, math.ceil((y + side) / _MASK_STEP))
-        c0, c1 = max(0, int(x // _MASK_STEP)), max(0, math.ceil((x + side) / _MASK_STEP))
-        self._covered[r0:r1, c0:c1] = True

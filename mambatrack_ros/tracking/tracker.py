@@ -276,24 +276,29 @@ class Tracker:
             t0 = time.perf_counter()
             frame = validate_frame(frame)
             cfg = self._config
-            lost = self._monitor.state.is_lost
-            candidate = self._scan.candidate if lost and self._scan is not None else None
-            source = candidate or (self._confident_box if lost else self._box)
-            wide = lost and candidate is None  # the lost search: wider, and no motion prior
-            found = self._search(frame, [source], cfg.lost_search_factor if wide else cfg.search_factor,
-                                 None if wide else self._window(self._model.config.feat_size))
-            (predicted, score), enhanced = found.results[0], found.enhanced[0]
-            observed = score  # a candidate counts as found only once confirmed
-            if candidate is not None and not self._scan.confirm(predicted, score, cfg.redetect_threshold,
-                                                                cfg.redetect_confirm_frames):
+            scan = self._scan_for(frame) if self._monitor.state is TrackState.REDETECTING else None
+            candidate = None if scan is None else scan.candidate
+            if self._monitor.state.is_lost and candidate is None:  # wider, no motion prior, and the windows
+                sources = [self._confident_box] + ([] if scan is None else scan.next_sources())
+                factor, window = cfg.lost_search_factor, None
+            else:  # tracking, or confirming a re-detected candidate as if tracking it
+                sources, factor, window = [candidate or self._box], cfg.search_factor, self._window(
+                    self._model.config.feat_size)
+            found = self._search(frame, sources, factor, window)
+            predicted, score = max(found.results, key=lambda result: result[1])
+            enhanced = found.enhanced[0]
+            observed = score  # while re-detecting, only a confirmed candidate counts as found
+            if candidate is not None:
+                observed = score if scan.confirm(predicted, score, cfg.redetect_threshold,
+                                                 cfg.redetect_confirm_frames) else 0.0
+            elif scan is not None:
+                scan.propose(predicted, score, cfg.redetect_threshold)
                 observed = 0.0
             state = self._monitor.observe(observed)
             if observed >= cfg.score_threshold:
                 self._confident_box = predicted
-            searched: tuple[Box, ...] = ()
-            if state is TrackState.REDETECTING:
-                searched = self._redetect(frame, found.timings)
-            elif state is TrackState.TRACKING:
+            searched = () if scan is None or candidate is not None else scan.search(sources)
+            if state is TrackState.TRACKING:
                 self._scan = None
             self._box = predicted if state is TrackState.TRACKING else self._confident_box
             enhanced_crop = None
@@ -336,7 +341,7 @@ class Tracker:
             self._config, self._device, self._model = config, device, model
             self._monitor.score_threshold = config.score_threshold
             self._monitor.lost_frames = config.lost_frames
-            self._monitor.redetect = config.redetect_windows > 0
+            self._monitor.set_redetect(config.redetect_windows > 0)
             self._scan = None  # its layout and budget came from the old options; the next lost frame starts one
             if not changed:
                 return
@@ -432,22 +437,12 @@ class Tracker:
         timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3}
         return _Searched(results, enhanced, brightness, crops, search, timings)
 
-    def _redetect(self, frame: np.ndarray, timings: dict[str, float]) -> tuple[Box, ...]:
-        """This frame's share of the whole-frame search (none while a candidate awaits confirmation); its
-        stage times are added to ``timings``. Returns the windows searched."""
-        cfg = self._config
+    def _scan_for(self, frame: np.ndarray) -> RedetectScan:
+        """The scan of this loss, laid out on its first frame from the frame and the last confident box."""
         if self._scan is None:
-            self._scan = RedetectScan(frame.shape[0], frame.shape[1], self._confident_box, cfg.lost_search_factor,
-                                      cfg.redetect_windows)
-        if self._scan.candidate is not None:
-            return ()
-        sources = self._scan.next_sources()
-        found = self._search(frame, sources, cfg.lost_search_factor, None)
-        for stage, ms in found.timings.items():
-            timings[stage] += ms
-        box, score = max(found.results, key=lambda result: result[1])
-        self._scan.propose(box, score, cfg.redetect_threshold)
-        return tuple(self._scan.window(source) for source in sources)
+            self._scan = RedetectScan(frame.shape[0], frame.shape[1], self._confident_box,
+                                      self._config.lost_search_factor, self._config.redetect_windows)
+        return self._scan
 
     def _window(self, size: int) -> torch.Tensor:
         if size not in self._windows:
