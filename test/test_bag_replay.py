@@ -161,3 +161,13 @@ def _flight(tmp_path: Path, name: str = "two") -> Path:
     path = tmp_path / name
     write_tracking_bag(path, FLIGHT.frames[:2], FLIGHT.fps)
     return path
+
+
+def test_replay_options_reach_the_tracker():
+    from mambatrack_ros.bag.replay import build_parser, tracker_config_from
+
+    args = build_parser().parse_args(["bag", "--redetect-windows", "3", "--redetect-threshold", "0.6",
+                                      "--redetect-confirm-frames", "2"])
+    config = tracker_config_from(args)
+    assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
+    assert tracker_config_from(build_parser().parse_args(["bag"])).redetect_windows == TrackerConfig().redetect_windows

@@ -311,6 +311,26 @@ def test_diagnostics_report_state_rate_latency_drops_device(harness):
     assert int(status.values["frames_processed"]) > 0 and float(status.values["latency_ms_mean"]) > 0
 
 
+def test_diagnostics_report_redetecting_with_frames_lost_and_coverage(harness):
+    harness.tracking()
+    changes = [("redetect_threshold", 1.0), ("score_threshold", 1.0), ("lost_frames", 1), ("redetect_windows", 2)]
+    try:
+        for name, value in changes:  # a score is < 1: every frame a miss, and nothing re-detected
+            assert harness.set_parameter(name, value)[0], name
+        for _ in range(4):
+            assert not harness.result(harness.image()).detections, "no detection while lost"
+        status = harness.status(lambda s: s.values.get("state") == "redetecting"
+                                and float(s.values.get("redetect_coverage", 0)) > 0)
+        assert status.level == "warn" and "re-detecting" in status.message and "of the frame searched" in status.message
+        assert int(status.values["frames_lost"]) >= 1 and float(status.values["redetect_coverage"]) <= 1
+    finally:
+        for name, value in [("redetect_windows", 0), ("lost_frames", 5), ("score_threshold", 0.0),
+                            ("redetect_threshold", 0.5)]:
+            assert harness.set_parameter(name, value)[0], name
+    assert harness.tracking().detections
+    assert harness.status(lambda s: s.values.get("state") == "tracking").values["frames_lost"] == "0"
+
+
 def test_use_sim_time_stamps_and_latency_follow_the_ros_clock(harness):
     clock = harness.client.publisher(Clock, "/clock", RELIABLE)
     sim_ns = 1_000 * 10**9

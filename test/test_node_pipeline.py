@@ -116,3 +116,26 @@ def test_warm_up_leaves_the_pipeline_idle_with_its_prompt_and_roi(tmp_path):
     assert pipeline.state is TrackState.IDLE and pipeline.prompt == "yellow box" and pipeline.track_id == ""
     out = pipeline.process(rgb_to_image(moving_square(0), make_header(1, "camera")))
     assert out.started and out.track_id == "1" and out.result.box == (60.0, 100.0, 40.0, 40.0)
+
+
+def test_debug_image_shows_the_windows_searched_while_redetecting(checkpoint):
+    from mambatrack_ros.node.overlay import _WINDOW_COLOUR
+
+    config = TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never", score_threshold=1.0,
+                           lost_frames=1, redetect_windows=2, redetect_threshold=1.0)  # every frame a miss
+    pipeline = TrackingPipeline(config, initial_box=(60.0, 100.0, 40.0, 40.0))
+    outputs = [pipeline.process(rgb_to_image(scene(i), make_header(i, "camera")), want_debug=True) for i in range(4)]
+    last = outputs[-1]
+    assert last.result.state is TrackState.REDETECTING and not last.detections.detections
+    assert len(last.result.searched) == 3, "the lost search and two windows"
+    drawn = (image_to_rgb(last.debug) == _WINDOW_COLOUR).all(axis=2)
+    outlines = np.zeros_like(drawn)
+    for x, y, side, _ in last.result.searched:
+        x0, y0, x1, y1 = round(x), round(y), round(x + side), round(y + side)
+        for row in (y0, y1):
+            outlines[max(row - 1, 0):max(row + 2, 0), max(x0, 0):max(x1 + 1, 0)] = True
+        for col in (x0, x1):
+            outlines[max(y0, 0):max(y1 + 1, 0), max(col - 1, 0):max(col + 2, 0)] = True
+    assert drawn.sum() > 50 and not (drawn & ~outlines).any(), "the window outlines, and only there"
+    plain = image_to_rgb(outputs[0].debug)
+    assert not (plain == _WINDOW_COLOUR).all(axis=2).any(), "no windows while tracking"

@@ -77,3 +77,24 @@ def test_bad_config_names_the_field(field, value):
 def test_bad_frame_index():
     with pytest.raises(IndexError):
         NightFlightScene(SMALL, seed=0).render(24)
+
+
+def test_look_away_takes_the_target_out_of_view_and_back_from_the_other_side():
+    cfg = NightFlightConfig(width=320, height=180, num_frames=60, fps=10.0, out_of_view=True,
+                            out_of_view_frames=10, occlusion=False)
+    scene = NightFlightScene(cfg, seed=11)
+    away = np.flatnonzero(np.isnan(scene.boxes[:, 0]))
+    assert 10 <= len(away) <= 10 + 2 * 6 and np.all(np.diff(away) == 1), "one stretch out of view"
+    assert "out_of_view" in scene.attributes and np.all(scene.visibility[away] == 0)
+    before, after = scene.boxes[away[0] - 1], scene.boxes[away[-1] + 1]
+    centre = np.array([cfg.width, cfg.height]) / 2
+    leave, enter = before[:2] + before[2:] / 2 - centre, after[:2] + after[2:] / 2 - centre
+    assert np.dot(leave, enter) < 0, "it comes back from the other side of the frame"
+    plain = NightFlightScene(NightFlightConfig(width=320, height=180, num_frames=60, fps=10.0, occlusion=False),
+                             seed=11)
+    start = away[0] - 6  # the pan out starts at most 6 frames (0.6 s) before the target is gone
+    assert np.allclose(plain.boxes[:start], scene.boxes[:start]), "the same flight until then"
+    assert plain.prompt == scene.prompt and plain.camera == scene.camera
+    assert "out_of_view" not in plain.attributes and not np.isnan(plain.boxes).any()
+    with pytest.raises(ValueError, match="out_of_view_frames"):
+        NightFlightConfig(num_frames=30, fps=10.0, out_of_view=True, out_of_view_frames=20)

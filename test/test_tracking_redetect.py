@@ -207,3 +207,14 @@ def test_redetection_never_runs_while_tracking():
         assert all(r.state is TrackState.TRACKING and not r.searched and r.coverage == 0.0 for r in results)
         runs.append(([r.box for r in results], net.forwards))
     assert runs[0] == runs[1] and set(runs[1][1]) == {1}
+
+
+def test_switching_redetection_at_run_time_renames_the_lost_state():
+    tracker = spot_tracker(ColourSpotNet())
+    assert lose(tracker)[-1].state is TrackState.LOST
+    tracker.reconfigure(tracker.config.replace(redetect_windows=2))
+    assert tracker.state is TrackState.REDETECTING and tracker.update(frame_with()).searched
+    tracker.reconfigure(tracker.config.replace(redetect_windows=0))
+    assert tracker.state is TrackState.LOST
+    result = tracker.update(frame_with(("red", 100.0, 80.0)))
+    assert result.state is TrackState.TRACKING and not result.searched, "the lost search recovers at once again"

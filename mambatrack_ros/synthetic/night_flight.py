@@ -59,7 +59,8 @@ class NightFlightConfig:
     num_distractors: int = 2
     occlusion: bool = True
     occlusion_frames: int = 8  # about how many frames the canopy hides the target
-    out_of_view: bool = False  # the drone looks away once: the target leaves the view and comes back
+    out_of_view: bool = False  # the drone looks away once: the target leaves the view and comes back (the
+    # same movers and drone path as without it; the world map grows to cover the look-away, so its texture differs)
     out_of_view_frames: int = 20  # frames the view is fully away (the pans out and back add a few)
     scale_range: float = 2.5  # max / min drone altitude factor over a cycle (target scale change)
     exposure: tuple[float, float] = (0.6, 1.4)

@@ -39,14 +39,14 @@ class LostMonitor:
         self.lost_frames = lost_frames
         self.redetect = redetect
         """Report the lost state as ``redetecting``: the tracker searches the whole frame meanwhile."""
+        self.state = TrackState.IDLE
+        self.low_score_frames = 0
 
     def set_redetect(self, redetect: bool) -> None:
         """Switch re-detection on or off; a lost track is renamed at once."""
         self.redetect = redetect
         if self.state.is_lost:
             self.state = TrackState.REDETECTING if redetect else TrackState.LOST
-        self.state = TrackState.IDLE
-        self.low_score_frames = 0
 
     def start(self) -> None:
         self.state = TrackState.TRACKING

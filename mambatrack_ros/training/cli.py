@@ -99,6 +99,7 @@ def parser() -> argparse.ArgumentParser:
     ren.add_argument("--fps", type=float, default=30.0)
     ren.add_argument("--frames", type=int, default=100)
     ren.add_argument("--target", default="random", choices=("vehicle", "person", "random"))
+    ren.add_argument("--out-of-view", action="store_true", help="the drone looks away once (NaN ground truth)")
     ren.add_argument("--export", default="", help="also write the flights as OTB-layout sequences here")
     exp = sub.add_parser("export", help="strip the training state: a release checkpoint for weights/")
     exp.add_argument("checkpoint")
@@ -237,7 +238,7 @@ def render(args: argparse.Namespace) -> None:
 
     first, _, end = args.seeds.partition(":")
     seeds = list(range(int(first), int(end))) if end else [int(first)]
-    config = NightFlightConfig(fps=args.fps, num_frames=args.frames, target=args.target)
+    config = NightFlightConfig(fps=args.fps, num_frames=args.frames, target=args.target, out_of_view=args.out_of_view)
     render_cache(args.out, seeds, config)
     if args.export:
         print(f"wrote {len(export_sequences(args.out, args.export))} sequences under {args.export}")
