@@ -11,7 +11,7 @@ budget without the prompt (template only). Reported per configuration, over all 
 * AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
 * frames to recovery: per reappearance (the first visible frame after the target was out of view, or
   after the canopy hid it, visibility < 0.05 -> >= 0.5), the frames until the state is ``tracking`` with IoU
-  > 0.3; median over events, a never-recovered event counts as infinite;
+  > 0.3; median per kind of event, a never-recovered event counts as infinite;
 * false recoveries: the state turning to ``tracking`` on a box with IoU <= 0.1 with the target (or while
   it is out of view), and how many of them sit on a look-alike (IoU > 0.3 with one);
 * candidates: re-detection proposals on the target / on a look-alike / elsewhere (the prompt ablation);
@@ -45,7 +45,7 @@ class Tally:
     """One configuration over all flights."""
 
     aucs: list[float] = field(default_factory=list)
-    recovery: list[float] = field(default_factory=list)
+    recovery: dict[str, list[float]] = field(default_factory=lambda: {"out of view": [], "canopy": []})
     false_recoveries: int = 0
     false_on_distractor: int = 0
     candidates: dict[str, int] = field(default_factory=lambda: {"target": 0, "look-alike": 0, "elsewhere": 0})
@@ -58,15 +58,17 @@ def overlaps(box, boxes: np.ndarray) -> np.ndarray:
     return iou(np.repeat(np.asarray(box, float)[None], len(rows), 0), rows)
 
 
-def reappearances(gt: np.ndarray, visibility: np.ndarray) -> list[int]:
-    """First visible frames after the target was out of view or fully hidden by the canopy."""
-    events, hidden = [], False
+def reappearances(gt: np.ndarray, visibility: np.ndarray) -> list[tuple[int, str]]:
+    """(first visible frame, why it was gone) after the target was out of view or hidden by the canopy."""
+    events, gone = [], ""
     for i in range(1, len(gt)):
-        if np.isnan(gt[i, 0]) or visibility[i] < 0.05:
-            hidden = True
-        elif hidden and visibility[i] >= 0.5:
-            events.append(i)
-            hidden = False
+        if np.isnan(gt[i, 0]):
+            gone = "out of view"
+        elif visibility[i] < 0.05:
+            gone = gone or "canopy"
+        elif gone and visibility[i] >= 0.5:
+            events.append((i, gone))
+            gone = ""
     return events
 
 
@@ -98,20 +100,20 @@ def track_flight(tracker: Tracker, scene: NightFlightScene, frames: list[np.ndar
     tally.aucs.append(ope_scores(pred, gt).auc)
     hits = np.array([s is TrackState.TRACKING for s in states]) & (np.nan_to_num(iou(pred, np.nan_to_num(gt)))
                                                                   > RECOVERED_IOU)
-    for start in reappearances(gt, scene.visibility):
+    for start, why in reappearances(gt, scene.visibility):
         later = np.flatnonzero(hits[start:])
-        tally.recovery.append(float(later[0]) if later.size else float("inf"))
+        tally.recovery[why].append(float(later[0]) if later.size else float("inf"))
 
 
 def row(label: str, tally: Tally, baseline: Tally | None) -> str:
     auc = statistics.fmean(tally.aucs)
     delta = "" if baseline is None else f"{auc - statistics.fmean(baseline.aucs):+.3f}"
-    rec = tally.recovery
+    rec = [*tally.recovery["out of view"], *tally.recovery["canopy"]]
     recovered = sum(np.isfinite(rec))
-    median = statistics.median(rec) if rec else float("nan")
+    median = " / ".join(f"{statistics.median(v):g}" if v else "-" for v in tally.recovery.values())
     ms = {k: (f"{statistics.fmean(v):.0f}" if v else "-") for k, v in tally.ms.items()}
     c = tally.candidates
-    return (f"| {label} | {auc:.3f} | {delta} | {recovered}/{len(rec)} | {median:g} | "
+    return (f"| {label} | {auc:.3f} | {delta} | {recovered}/{len(rec)} | {median} | "
             f"{tally.false_recoveries} ({tally.false_on_distractor}) | {c['target']} / {c['look-alike']} / "
             f"{c['elsewhere']} | {ms['tracking']} | {ms['redetecting']} |")
 
@@ -154,8 +156,9 @@ def main() -> int:
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
           f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, {threads} threads, "
           f"load average {load}\n")
-    print("| configuration | AUC | vs off | recovered | median frames to recovery | false recoveries (on a "
-          "look-alike) | candidates target / look-alike / elsewhere | ms tracking | ms redetecting |")
+    print("| configuration | AUC | vs off | recovered | median frames to recovery (out of view / canopy) | "
+          "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "
+          "ms redetecting |")
     print("|---|---|---|---|---|---|---|---|---|")
     for label, n, language in configs:  # each against re-detection off with the same prompt use
         baseline = tallies.get("off" if language else "off, no prompt")

@@ -12,11 +12,11 @@ import pytest
 
 from mambatrack_ros.datasets.darken import SequenceDarkener
 from mambatrack_ros.datasets.sequences import load_sequence
-from mambatrack_ros.evaluation.metrics import aggregate, ope_scores
+from mambatrack_ros.evaluation.metrics import aggregate, iou, ope_scores
 from mambatrack_ros.evaluation.runner import sequence_seed
 from mambatrack_ros.model.checkpoint import load_checkpoint
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
-from mambatrack_ros.tracking.tracker import TrackerConfig
+from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackState
 from mambatrack_ros.training.sources import Clip, read_rgb
 from mambatrack_ros.training.validation import validate_tracker
 
@@ -53,3 +53,42 @@ def test_shipped_tiny_follows_a_real_held_out_clip(shared_data, darkened):
     tracked = validate_tracker(load_checkpoint("tiny"), [clip], config=TrackerConfig(device="cpu"))["auc"]
     still = ope_scores(np.repeat(clip.boxes[:1], len(clip.boxes), axis=0), clip.boxes).auc
     assert tracked > still + REAL_MARGIN, (tracked, still)
+
+
+def _track(tracker, frames, first_box, prompt):
+    tracker.initialize(frames[0], first_box, prompt=prompt)
+    return [tracker.update(frame) for frame in frames[1:]]
+
+
+REDETECT_FLIGHT = NightFlightConfig(num_frames=100, fps=10.0, target="vehicle", out_of_view=True,
+                                    out_of_view_frames=15, occlusion=False)
+REDETECT_SEED = 930001  # a test flight (not trained or tuned on) where the lost search alone never finds it again
+
+
+def test_redetection_finds_the_target_again_after_it_left_the_view():
+    seq = generate_sequence(REDETECT_FLIGHT, REDETECT_SEED)
+    back = int(np.flatnonzero(np.isnan(seq.boxes[:, 0]))[-1]) + 1  # the first frame it is in view again
+    model, runs = load_checkpoint("tiny"), {}
+    for windows in (0, 2):
+        tracker = Tracker(TrackerConfig(device="cpu", redetect_windows=windows), model=model)
+        results = _track(tracker, list(seq.frames), tuple(seq.boxes[0]), seq.prompt)
+        boxes = np.array([seq.boxes[0]] + [r.box for r in results])
+        held = [r.state is TrackState.TRACKING and iou(np.array([r.box]), seq.boxes[i + 1:i + 2])[0] > 0.3
+                for i, r in enumerate(results)]
+        runs[windows] = (ope_scores(boxes, seq.boxes).auc, next((i + 1 - back for i in range(back - 1, len(held))
+                                                                 if held[i]), None))
+        if windows:
+            assert any(r.state is TrackState.REDETECTING and r.searched for r in results)
+    (auc_off, recovered_off), (auc_on, recovered_on) = runs[0], runs[2]
+    assert recovered_off is None and recovered_on is not None and recovered_on <= 20, runs
+    assert auc_on > auc_off + 0.1, runs
+
+
+def test_redetection_never_fires_while_the_target_is_held():
+    seq = generate_sequence(NightFlightConfig(num_frames=60, fps=10.0, target="vehicle", occlusion=False), 930010)
+    model, runs = load_checkpoint("tiny"), []
+    for windows in (0, 4):
+        tracker = Tracker(TrackerConfig(device="cpu", redetect_windows=windows), model=model)
+        runs.append(_track(tracker, list(seq.frames), tuple(seq.boxes[0]), seq.prompt))
+    assert all(r.state is TrackState.TRACKING and not r.searched for r in runs[1]), "held all along"
+    assert [r.box for r in runs[0]] == [r.box for r in runs[1]]
