@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from mambatrack_ros.model.presets import get_preset
-from mambatrack_ros.tracking.redetect import OVERLAP, RedetectScan, window_centres
+from mambatrack_ros.tracking.redetect import OVERLAP, RedetectScan, limit_scale, window_centres
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackState
 
 H, W = 360, 640
@@ -218,3 +218,11 @@ def test_switching_redetection_at_run_time_renames_the_lost_state():
     assert tracker.state is TrackState.LOST
     result = tracker.update(frame_with(("red", 100.0, 80.0)))
     assert result.state is TrackState.TRACKING and not result.searched, "the lost search recovers at once again"
+
+
+def test_window_scale_stays_near_the_start_size():
+    start = (100.0, 100.0, 20.0, 10.0)
+    assert limit_scale((50.0, 50.0, 30.0, 15.0), start) == (50.0, 50.0, 30.0, 15.0)
+    x, y, w, h = limit_scale((0.0, 0.0, 160.0, 80.0), start)  # grew 8x while drifting: back to 2x
+    assert (w, h) == pytest.approx((40.0, 20.0)) and (x + w / 2, y + h / 2) == pytest.approx((80.0, 40.0))
+    assert limit_scale((0.0, 0.0, 4.0, 2.0), start)[2:] == pytest.approx((10.0, 5.0))

@@ -20,7 +20,18 @@ OVERLAP = 1.0 / 3.0
 """Share of a window's side its neighbours overlap: a point between neighbouring centres lies at least 1/6
 side inside one of them, so a target (1/6 of the side at the default 6x) lies whole in at least one window;
 the outermost windows reach the frame's border."""
+SCALE_LIMIT = 2.0
+"""The windows' target size stays within this factor of the size the track started at: a box that grew while
+the tracker drifted onto background would otherwise make the windows too coarse to see the target in."""
 _MASK_STEP = 8  # pixels per cell of the coverage mask
+
+
+def limit_scale(box: Box, reference: Box, limit: float = SCALE_LIMIT) -> Box:
+    """``box`` about its centre, scaled so its side ``sqrt(w * h)`` is within ``limit`` x ``reference``'s."""
+    side, ref = math.sqrt(box[2] * box[3]), math.sqrt(reference[2] * reference[3])
+    scale = min(max(side, ref / limit), ref * limit) / side
+    w, h = box[2] * scale, box[3] * scale
+    return (box[0] + (box[2] - w) / 2.0, box[1] + (box[3] - h) / 2.0, w, h)
 
 
 def window_centres(height: int, width: int, side: float, overlap: float = OVERLAP) -> np.ndarray:
@@ -46,14 +57,15 @@ def window_centres(height: int, width: int, side: float, overlap: float = OVERLA
 class RedetectScan:
     """One loss episode: the window layout, the round-robin cursor, the coverage and the pending candidate.
 
-    ``box`` is the last confident box: its size fixes the windows' scale (``side = factor * sqrt(w * h)``)
-    and its centre the order (nearest windows first).
+    ``box`` (kept as ``origin``) is the last confident box: its size fixes the windows' scale (``side =
+    factor * sqrt(w * h)``) and its centre the order (nearest windows first).
     """
 
     def __init__(self, height: int, width: int, box: Box, factor: float, windows_per_frame: int) -> None:
         if windows_per_frame < 1:
             raise ValueError(f"windows_per_frame must be >= 1, got {windows_per_frame}")
         self.height, self.width = height, width
+        self.origin = box
         self.target_size = (box[2], box[3])
         self.side = factor * math.sqrt(box[2] * box[3])
         centres = window_centres(height, width, self.side)

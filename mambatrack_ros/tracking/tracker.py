@@ -22,7 +22,7 @@ import torch
 
 from mambatrack_ros.tracking.crops import Box, clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import EnhanceMode, crop_brightness, should_enhance
-from mambatrack_ros.tracking.redetect import RedetectScan
+from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
 
@@ -206,6 +206,7 @@ class Tracker:
         self._templates: dict[bool, torch.Tensor] = {}  # keyed by "enhanced"
         self._box: Box | None = None
         self._confident_box: Box | None = None
+        self._start_box: Box | None = None
         self._warned_non_finite = False
 
     # --- public API -------------------------------------------------------------------------------------
@@ -253,7 +254,7 @@ class Tracker:
                 self._sync()
             done = time.perf_counter()
             self._template_crop, self._templates = crop, templates
-            self._box = self._confident_box = box
+            self._box = self._confident_box = self._start_box = box
             self._scan = None
             self._warned_non_finite = False
             self._monitor.start()
@@ -279,7 +280,7 @@ class Tracker:
             scan = self._scan_for(frame) if self._monitor.state is TrackState.REDETECTING else None
             candidate = None if scan is None else scan.candidate
             if self._monitor.state.is_lost and candidate is None:  # wider, no motion prior, and the windows
-                sources = [self._confident_box] + ([] if scan is None else scan.next_sources())
+                sources = [self._confident_box] if scan is None else [scan.origin, *scan.next_sources()]
                 factor, window = cfg.lost_search_factor, None
             else:  # tracking, or confirming a re-detected candidate as if tracking it
                 sources, factor, window = [candidate or self._box], cfg.search_factor, self._window(
@@ -319,7 +320,7 @@ class Tracker:
             self._scan = None
             self._template_crop = None
             self._templates = {}
-            self._box = self._confident_box = None
+            self._box = self._confident_box = self._start_box = None
 
     def reconfigure(self, config: TrackerConfig) -> None:
         """Apply a new configuration without losing the track where possible.
@@ -438,10 +439,12 @@ class Tracker:
         return _Searched(results, enhanced, brightness, crops, search, timings)
 
     def _scan_for(self, frame: np.ndarray) -> RedetectScan:
-        """The scan of this loss, laid out on its first frame from the frame and the last confident box."""
+        """The scan of this loss, laid out on its first frame from the frame and the last confident box (its
+        size kept near the start's)."""
         if self._scan is None:
-            self._scan = RedetectScan(frame.shape[0], frame.shape[1], self._confident_box,
-                                      self._config.lost_search_factor, self._config.redetect_windows)
+            origin = limit_scale(self._confident_box, self._start_box)
+            self._scan = RedetectScan(frame.shape[0], frame.shape[1], origin, self._config.lost_search_factor,
+                                      self._config.redetect_windows)
         return self._scan
 
     def _window(self, size: int) -> torch.Tensor:
