@@ -15,7 +15,8 @@ def draw_overlay(frame: np.ndarray, box: Box | None, state: str, score: float | 
     """A copy of ``frame`` with the annotation; line and text sizes follow the frame size so 4K stays legible.
 
     ``searched``: the re-detection windows of this frame (thin outlines); ``coverage`` is printed while
-    re-detecting."""
+    re-detecting.
+    """
     out = frame.copy()
     height, width = out.shape[:2]
     scale = max(0.4, min(width, height) / 720.0)

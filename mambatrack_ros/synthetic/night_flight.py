@@ -189,7 +189,8 @@ class NightFlightScene:
 
     def distractor_boxes(self) -> np.ndarray:
         """[D, N, 4] boxes of the look-alikes per frame (clipped like the target's; zero size out of view),
-        so an evaluation can tell a jump to a distractor from other failures."""
+        so an evaluation can tell a jump to a distractor from other failures.
+        """
         n = len(self)
         return np.array([[self._box(d, i) for i in range(n)] for d in self.distractors], np.float64).reshape(-1, n, 4)
 
@@ -274,7 +275,8 @@ class NightFlightScene:
 
     def _look_away(self, rng: np.random.Generator) -> np.ndarray:
         """[N, 2] camera offset: pan out along one direction, swing it half a turn while the target is out of
-        view, pan back; far enough that the whole target leaves the frame."""
+        view, pan back; far enough that the whole target leaves the frame.
+        """
         cfg, n = self.config, self.config.num_frames
         pan, hold = _pan_frames(cfg.fps), cfg.out_of_view_frames
         first = int(rng.integers(int(0.25 * n), max(int(0.25 * n) + 1, n - 2 * pan - hold - int(0.15 * n))))

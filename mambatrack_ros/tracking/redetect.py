@@ -87,7 +87,8 @@ class RedetectScan:
 
     def next_sources(self) -> list[Box]:
         """This frame's windows as target-sized boxes at their centres (``sample_target`` with the factor
-        then crops exactly the window); the cursor wraps, so the frame is searched again and again."""
+        then crops exactly the window); the cursor wraps, so the frame is searched again and again.
+        """
         count = min(self.windows_per_frame, len(self.centres))
         picks = [(self._cursor + k) % len(self.centres) for k in range(count)]
         self._cursor = (self._cursor + count) % len(self.centres)
@@ -96,7 +97,8 @@ class RedetectScan:
 
     def search(self, sources: list[Box]) -> tuple[Box, ...]:
         """Record target-sized ``sources`` (the windows, and the lost search around the last box) as searched
-        this frame: they count towards ``coverage``; returns their windows."""
+        this frame: they count towards ``coverage``; returns their windows.
+        """
         windows = tuple(self.window(source) for source in sources)
         for x, y, side, _ in windows:
             r0, r1 = max(0, int(y // _MASK_STEP)), max(0, math.ceil((y + side) / _MASK_STEP))
@@ -118,7 +120,8 @@ class RedetectScan:
 
     def confirm(self, box: Box, score: float, threshold: float, frames_needed: int) -> bool:
         """The candidate searched again this frame: True once it has scored ``frames_needed`` times in a
-        row (the track resumes at ``box``); a miss drops it and the scan goes on."""
+        row (the track resumes at ``box``); a miss drops it and the scan goes on.
+        """
         if self.candidate is None:
             raise RuntimeError("RedetectScan.confirm without a candidate")
         if score < threshold:

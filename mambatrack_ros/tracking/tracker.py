@@ -440,7 +440,8 @@ class Tracker:
 
     def _scan_for(self, frame: np.ndarray) -> RedetectScan:
         """The scan of this loss, laid out on its first frame from the frame and the last confident box (its
-        size kept near the start's)."""
+        size kept near the start's).
+        """
         if self._scan is None:
             origin = limit_scale(self._confident_box, self._start_box)
             self._scan = RedetectScan(frame.shape[0], frame.shape[1], origin, self._config.lost_search_factor,
