@@ -15,8 +15,8 @@ mambatrack:
     lost_frames: 5
     size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
     # While lost, search the whole frame: windows per frame (0 = off); a candidate needs redetect_threshold
-    # (>= score_threshold) and the same again on redetect_confirm_frames more frames
-    redetect_windows: 0
+    # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames
+    redetect_windows: 2
     redetect_threshold: 0.5
     redetect_confirm_frames: 1
     # Inputs

@@ -164,15 +164,16 @@ def test_redetect_spec_sets_the_tracker_options_and_names_the_run(tmp_path: Path
 
     spec = parse_tracker_spec("mambatrack:tiny,redetect=3:0.6:2,device=cpu")
     assert spec.name == "MambaTrack-tiny-redetect3:0.6:2" and fingerprint(spec)["redetect"] == "3:0.6:2"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect=0"))["redetect"] == "0:0.5:1"
     assert redetect_options(spec.redetect) == {"redetect_windows": 3, "redetect_threshold": 0.6,
                                                "redetect_confirm_frames": 2}
     config = MambaTrackRunner(spec)._tracker.config
     assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
-    assert "redetect" not in fingerprint(parse_tracker_spec("mambatrack:tiny")), "older results still resume"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny"))["redetect"] == "2:0.5:1", "the defaults, recorded"
     with pytest.raises(ValueError, match="redetect must be N"):
         parse_tracker_spec("mambatrack,redetect=two")
     with pytest.raises(ValueError, match="redetect_threshold"):
-        check_available(parse_tracker_spec("mambatrack,redetect=2:0.1"))
+        check_available(parse_tracker_spec("mambatrack,redetect=2:1.5"))
 
 
 def test_progress_lines_when_not_a_terminal() -> None:

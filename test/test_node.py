@@ -324,8 +324,8 @@ def test_diagnostics_report_redetecting_with_frames_lost_and_coverage(harness):
         assert status.level == "warn" and "re-detecting" in status.message and "of the frame searched" in status.message
         assert int(status.values["frames_lost"]) >= 1 and float(status.values["redetect_coverage"]) <= 1
     finally:
-        for name, value in [("redetect_windows", 0), ("lost_frames", 5), ("score_threshold", 0.0),
-                            ("redetect_threshold", 0.5)]:
+        for name, value in [("redetect_windows", 2), ("lost_frames", 5), ("score_threshold", 0.0),
+                            ("redetect_threshold", 0.5)]:  # back to the parameter file's values
             assert harness.set_parameter(name, value)[0], name
     assert harness.tracking().detections
     assert harness.status(lambda s: s.values.get("state") == "tracking").values["frames_lost"] == "0"

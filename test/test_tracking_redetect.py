@@ -81,12 +81,10 @@ def test_candidate_needs_the_threshold_and_confirmation_in_a_row():
 @pytest.mark.parametrize("changes,field", [({"redetect_windows": -1}, "redetect_windows"),
                                            ({"redetect_windows": 1.5}, "redetect_windows"),
                                            ({"redetect_confirm_frames": 0}, "redetect_confirm_frames"),
-                                           ({"redetect_threshold": 1.5}, "redetect_threshold"),
-                                           ({"redetect_windows": 2, "redetect_threshold": 0.2}, "redetect_threshold")])
+                                           ({"redetect_threshold": 1.5}, "redetect_threshold")])
 def test_config_validates_the_redetect_options(changes, field):
     with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):
         TrackerConfig(**changes)
-    TrackerConfig(redetect_threshold=0.2)  # below score_threshold is fine while re-detection is off
 
 
 class ColourSpotNet(torch.nn.Module):
@@ -131,7 +129,8 @@ def iou(a, b) -> float:
 
 
 def spot_tracker(net: ColourSpotNet, **changes) -> Tracker:
-    options = {"device": "cpu", "enhance_mode": "never", "lost_frames": 2, "min_box_size": 4.0, **changes}
+    options = {"device": "cpu", "enhance_mode": "never", "lost_frames": 2, "min_box_size": 4.0, "redetect_windows": 0,
+               **changes}
     return Tracker(TrackerConfig(**options), model=net)
 
 

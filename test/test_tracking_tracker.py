@@ -105,7 +105,7 @@ def test_same_frames_give_the_same_boxes(checkpoint):
 def test_lost_widens_the_search_and_recovers_when_the_score_returns(model):
     # score_threshold 1.0: every frame is a miss. The sigmoid score is always below 1.
     tracker = make_tracker(model, score_threshold=1.0, lost_frames=3, enhance_mode="never",
-                           search_factor=4.0, lost_search_factor=7.0)
+                           search_factor=4.0, lost_search_factor=7.0, redetect_windows=0)
     tracker.initialize(scene(120), BOX)
     states = [tracker.update(scene(120, 4)).state for _ in range(2)]
     assert states == [TrackState.TRACKING, TrackState.TRACKING]
@@ -232,7 +232,7 @@ def test_non_finite_network_output_counts_as_a_miss_at_the_previous_box(model, c
         results = [tracker.update(scene(120, 2)) for _ in range(3)]
     assert [r.score for r in results] == [0.0, 0.0, 0.0]
     assert [r.box for r in results] == [BOX, BOX, BOX]
-    assert [r.state for r in results] == [TrackState.TRACKING, TrackState.LOST, TrackState.LOST]
+    assert [r.state for r in results] == [TrackState.TRACKING, TrackState.REDETECTING, TrackState.REDETECTING]
     assert sum("non-finite" in r.getMessage() for r in caplog.records) == 1
 
 

@@ -248,8 +248,10 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
-        if spec.redetect:  # only when set, so results run before the option existed still resume
-            out["redetect"] = spec.redetect
+        from mambatrack_ros.tracking.tracker import TrackerConfig
+
+        config = TrackerConfig(**redetect_options(spec.redetect))  # the defaults too: they decide the run
+        out["redetect"] = f"{config.redetect_windows}:{config.redetect_threshold}:{config.redetect_confirm_frames}"
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()

@@ -27,7 +27,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "lost_frames": (_TRACKER.lost_frames, "Consecutive misses after which the target is reported lost (>= 1)."),
     "size_rate": (_TRACKER.size_rate, "Share of the predicted box-size change applied per frame, in (0, 1]; 1 = none damped."),
     "redetect_windows": (_TRACKER.redetect_windows, "While lost, windows of the whole frame searched per frame; 0 = off."),
-    "redetect_threshold": (_TRACKER.redetect_threshold, "Score in [0, 1], >= score_threshold, that re-detection needs."),
+    "redetect_threshold": (_TRACKER.redetect_threshold, "Score in [0, 1] re-detection needs (score_threshold if higher)."),
     "redetect_confirm_frames": (_TRACKER.redetect_confirm_frames, "Frames a re-detected target must score again (>= 1)."),
     "image_reliability": ("best_effort", "QoS reliability of image subscriptions: best_effort or reliable."),
     "subscribe_compressed": (False, "Also subscribe to image/compressed (sensor_msgs/CompressedImage)."),

@@ -60,11 +60,14 @@ class TrackerConfig:
     """Smallest box side in pixels after clipping (OSTrack's clip margin)."""
     size_rate: float = 1.0
     """Share of the predicted size change applied per frame, in (0, 1]; 1 = OSTrack (no damping)."""
-    redetect_windows: int = 0
+    redetect_windows: int = 2
     """While lost, also search this many windows of the whole frame per frame (batched, round-robin, at the
-    last confident scale, ``lost_search_factor`` times its side); 0 = off. The state reads ``redetecting``."""
+    last confident scale, ``lost_search_factor`` times its side); 0 = off. The state reads ``redetecting``.
+    On by default: +0.13 AUC on generated flights with a look-away, unchanged where the track is never lost
+    (docs/redetection.md)."""
     redetect_threshold: float = 0.5
-    """Score a re-detection window must reach to become a candidate, and again to confirm it."""
+    """Score a re-detection window must reach to become a candidate, and again to confirm it (the higher of
+    this and ``score_threshold`` applies)."""
     redetect_confirm_frames: int = 1
     """Frames in a row a candidate must score again (searched as a tracking crop) before the track resumes."""
 
@@ -88,11 +91,6 @@ class TrackerConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:
                 raise ValueError(f"TrackerConfig.{name} must be an integer >= {low}, got {value!r}")
-        if self.redetect_windows and self.redetect_threshold < self.score_threshold:
-            raise ValueError(
-                f"TrackerConfig.redetect_threshold ({self.redetect_threshold}) must be at least score_threshold "
-                f"({self.score_threshold}): a re-detected target must look at least as sure as a tracked one"
-            )
         for name in ("template_factor", "search_factor", "lost_search_factor", "min_box_size"):
             _check_number(self, name, 0.0, math.inf, low_inclusive=False)
         if self.lost_search_factor < self.search_factor:
@@ -289,11 +287,11 @@ class Tracker:
             predicted, score = max(found.results, key=lambda result: result[1])
             enhanced = found.enhanced[0]
             observed = score  # while re-detecting, only a confirmed candidate counts as found
+            threshold = max(cfg.redetect_threshold, cfg.score_threshold)
             if candidate is not None:
-                observed = score if scan.confirm(predicted, score, cfg.redetect_threshold,
-                                                 cfg.redetect_confirm_frames) else 0.0
+                observed = score if scan.confirm(predicted, score, threshold, cfg.redetect_confirm_frames) else 0.0
             elif scan is not None:
-                scan.propose(predicted, score, cfg.redetect_threshold)
+                scan.propose(predicted, score, threshold)
                 observed = 0.0
             state = self._monitor.observe(observed)
             if observed >= cfg.score_threshold:
