@@ -22,6 +22,11 @@ mambatrack:
     lost_search_factor: 6.0     # > 0 and >= search_factor: the wider search while lost
     min_box_size: 10.0          # > 0, smallest box side in pixels
     size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
+    # While lost, search the whole frame: windows per frame (0 = off); a candidate needs redetect_threshold
+    # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames
+    redetect_windows: 2         # >= 0, windows per frame while lost; 0 = off
+    redetect_threshold: 0.5     # [0, 1], the score a window needs to become a candidate
+    redetect_confirm_frames: 1  # >= 1, frames a candidate must score again
     # Inputs
     image_reliability: best_effort   # best_effort (matches any camera) | reliable (lossless bag playback)
     subscribe_compressed: false      # also subscribe to image/compressed

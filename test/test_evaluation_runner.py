@@ -159,6 +159,23 @@ def test_fingerprint_follows_the_checkpoint_bytes(tmp_path: Path) -> None:
         fingerprint(parse_tracker_spec(f"mambatrack:{tmp_path / 'nope.pt'}"))
 
 
+def test_redetect_spec_sets_the_tracker_options_and_names_the_run(tmp_path: Path) -> None:
+    from mambatrack_ros.evaluation.trackers import MambaTrackRunner, fingerprint
+
+    spec = parse_tracker_spec("mambatrack:tiny,redetect_windows=3,redetect_threshold=0.6,"
+                              "redetect_confirm_frames=2,device=cpu")
+    assert spec.name == ("MambaTrack-tiny-redetect_windows_3-redetect_threshold_0.6-redetect_confirm_frames_2")
+    assert fingerprint(spec)["redetect"] == "3:0.6:2"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_windows=0"))["redetect"] == "0:0.5:1"
+    config = MambaTrackRunner(spec)._tracker.config
+    assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny"))["redetect"] == "2:0.5:1", "the defaults, recorded"
+    with pytest.raises(ValueError, match="redetect_windows must be an integer"):
+        parse_tracker_spec("mambatrack,redetect_windows=two")
+    with pytest.raises(ValueError, match="redetect_threshold must be a number in"):
+        parse_tracker_spec("mambatrack,redetect_threshold=1.5")
+
+
 def test_progress_lines_when_not_a_terminal() -> None:
     import io
 

@@ -316,7 +316,7 @@ def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: 
     result = out.result
     if result is not None:
         summary.tracked += result.state is TrackState.TRACKING
-        summary.lost += result.state is TrackState.LOST
+        summary.lost += result.state.is_lost
         summary.enhanced += bool(result.enhanced)
     if writer is not None:
         t0 = time.perf_counter()

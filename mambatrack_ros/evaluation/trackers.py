@@ -38,7 +38,7 @@ _OPENCV_KINDS = ("nano", "mil", "csrt", "kcf")
 _NANO_DIR_ENV = {"nano": ("NANOTRACK_DIR", "v2"), "nano3": ("NANOTRACK3_DIR", "v3")}
 _SPEC_OPTIONS = {"enhance": "enhance_mode", **{name: name for name in OPTIONS if name != "checkpoint"}}
 """Spec key -> tracker option; the checkpoint is the spec's target."""
-_SAME_BOXES = ("device", "preset")
+_SAME_BOXES = ("device", "preset", "runtime")
 """Options that change where a tracker runs or what is checked, not its boxes: left out of names and
 fingerprints."""
 _OPENCV_SEED = 20250101
@@ -269,6 +269,10 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
+        # re-detection's settings in force, defaults too: runs made before it existed, or with other defaults,
+        # must not be taken for runs with it
+        out["redetect"] = ":".join(str(spec.option(f"redetect_{name}")) for name in ("windows", "threshold",
+                                                                                      "confirm_frames"))
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()

@@ -141,6 +141,14 @@ class TrackerConfig:
                                  low=0.0, low_open=True)
     size_rate: float = option(1.0, "Share of the predicted box-size change applied per frame, in (0, 1]; "
                               "1 = OSTrack (no damping).", low=0.0, high=1.0, low_open=True)
+    redetect_windows: int = option(2, "While lost, windows of the whole frame searched per frame (batched, "
+                                   "round-robin, at the last confident scale); 0 = off. The state reads "
+                                   "redetecting.", low=0)
+    redetect_threshold: float = option(0.5, "Score in [0, 1] a re-detection window must reach to become a "
+                                       "candidate, and again to confirm it (score_threshold if higher).",
+                                       low=0.0, high=1.0)
+    redetect_confirm_frames: int = option(1, "Frames in a row a re-detected candidate must score again before "
+                                          "the track resumes.", low=1)
 
     def __post_init__(self) -> None:
         for opt in OPTIONS.values():

@@ -10,10 +10,18 @@ class TrackState(enum.StrEnum):
     IDLE = "idle"
     TRACKING = "tracking"
     LOST = "lost"
+    REDETECTING = "redetecting"
+    """Lost, and searching the whole frame for the target (``redetect_windows`` > 0)."""
     # The contract (docs/ARCHITECTURE.md) spells the members in lower case; both spellings work.
     idle = "idle"
     tracking = "tracking"
     lost = "lost"
+    redetecting = "redetecting"
+
+    @property
+    def is_lost(self) -> bool:
+        """Lost, whether or not the whole frame is being searched."""
+        return self in (TrackState.LOST, TrackState.REDETECTING)
 
 
 class LostMonitor:
@@ -23,11 +31,19 @@ class LostMonitor:
     needs one frame at or above the threshold.
     """
 
-    def __init__(self, score_threshold: float, lost_frames: int) -> None:
+    def __init__(self, score_threshold: float, lost_frames: int, redetect: bool = False) -> None:
         self.score_threshold = score_threshold
         self.lost_frames = lost_frames
+        self.redetect = redetect
+        """Report the lost state as ``redetecting``: the tracker searches the whole frame meanwhile."""
         self.state = TrackState.IDLE
         self.low_score_frames = 0
+
+    def set_redetect(self, redetect: bool) -> None:
+        """Switch re-detection on or off; a lost track is renamed at once."""
+        self.redetect = redetect
+        if self.state.is_lost:
+            self.state = TrackState.REDETECTING if redetect else TrackState.LOST
 
     def start(self) -> None:
         self.state = TrackState.TRACKING
@@ -47,5 +63,5 @@ class LostMonitor:
         else:
             self.low_score_frames += 1
             if self.low_score_frames >= self.lost_frames:
-                self.state = TrackState.LOST
+                self.state = TrackState.REDETECTING if self.redetect else TrackState.LOST
         return self.state
