@@ -119,7 +119,7 @@ def test_warm_up_leaves_the_pipeline_idle_with_its_prompt_and_roi(tmp_path):
 
 
 def test_debug_image_shows_the_windows_searched_while_redetecting(checkpoint):
-    from mambatrack_ros.node.overlay import _WINDOW_COLOUR
+    from mambatrack_ros.pipeline.overlay import _WINDOW_COLOUR
 
     config = TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never", score_threshold=1.0,
                            lost_frames=1, redetect_windows=2, redetect_threshold=1.0)  # every frame a miss
