@@ -1,11 +1,12 @@
 """Per-frame latency of ``Tracker.update`` on real frames, per preset, enhancer off and on; then the peers.
 
     .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--peers nano nano3] [--frames 30] \
-        [--device cpu] [--mlle-scale S]
+        [--device cpu] [--mlle-scale S] [--runtimes torch onnxruntime]
 
 Uses the committed weights of a preset when present, else random weights of the same architecture (the
 latency does not depend on the weight values; the table says which). `--mlle-scale` runs the enhancer at
-that `mlle_scale` instead of the checkpoint's own (same weights). Frames come from
+that `mlle_scale` instead of the checkpoint's own (same weights). `--runtimes` says what runs the stem and
+head on the CPU (`TrackerConfig.runtime`; the tracker's default is onnxruntime when installed). Frames come from
 ``../shared/data/tracking/<sequence>`` (the script exits with a message when it is absent); the tracker is
 started on the sequence's first ground-truth box. Threads as the commands set them (`--threads`, 0 = default).
 The peers are the evaluation's NanoTrack v2 (``nano``: ``cv2.TrackerNano``) and v3 (``nano3``: onnxruntime),
@@ -31,8 +32,10 @@ import torch  # noqa: E402
 from mambatrack_ros.evaluation.trackers import build_tracker, check_available, parse_tracker_spec  # noqa: E402
 from mambatrack_ros.model.checkpoint import load_checkpoint  # noqa: E402
 from mambatrack_ros.model.mambatrack import build_model, with_mlle_scale  # noqa: E402
+from mambatrack_ros.model.onnx_parts import use_onnxruntime  # noqa: E402
 from mambatrack_ros.model.presets import get_preset  # noqa: E402
 from mambatrack_ros.tracking import Tracker, TrackerConfig  # noqa: E402
+from mambatrack_ros.tracking.tracker import resolve_device  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking"
 WEIGHTS = Path(__file__).resolve().parents[1] / "mambatrack_ros" / "weights"
@@ -88,21 +91,23 @@ def summary(times_ms: list[float]) -> tuple[float, float, float]:
 
 
 def print_presets(args: argparse.Namespace, sequence: Path) -> None:
-    print("| preset | weights | device | mlle_scale | enhancer | frames | mean ms | median ms | p90 ms | fps | "
-          + " | ".join(f"{s} ms" for s in STAGES) + " |")
-    print("|" + "---|" * (10 + len(STAGES)))
-    for preset in args.presets:
+    print("| preset | weights | device | runtime | mlle_scale | enhancer | frames | mean ms | median ms | p90 ms | "
+          "fps | " + " | ".join(f"{s} ms" for s in STAGES) + " |")
+    print("|" + "---|" * (11 + len(STAGES)))
+    for preset, runtime in ((p, r) for p in args.presets for r in args.runtimes):
         count = args.frames if preset != "paper" else max(3, args.frames // 3)
         frames, box = load_frames(sequence, 1 + args.warmup + count)
         model, weights = load_model(preset, "cpu")
         if args.mlle_scale:
             model = with_mlle_scale(model, args.mlle_scale)
+        model = model.to(resolve_device(args.device)).eval()
+        runs_on = "onnxruntime" if use_onnxruntime(model, runtime) else "torch"
         for mode in ("never", "always"):
             tracker = Tracker(TrackerConfig(device=args.device, enhance_mode=mode), model=model)
             timings = run(tracker, frames, box, args.warmup)
             mean, median, p90 = summary([t["total"] for t in timings])
             stages = " | ".join(f"{statistics.fmean(t[s] for t in timings):.1f}" for s in STAGES)
-            print(f"| {preset} | {weights} | {tracker.device} | {model.config.mlle_scale} | "
+            print(f"| {preset} | {weights} | {tracker.device} | {runs_on} | {model.config.mlle_scale} | "
                   f"{'on' if mode == 'always' else 'off'} | "
                   f"{len(timings)} | {mean:.1f} | {median:.1f} | {p90:.1f} | "
                   f"{1e3 / mean:.1f} | {stages} |", flush=True)
@@ -133,6 +138,8 @@ def main() -> int:
     parser.add_argument("--device", default="auto")
     add_threads_argument(parser)
     parser.add_argument("--mlle-scale", type=int, default=0, help="enhancer mlle_scale (0: the checkpoint's)")
+    parser.add_argument("--runtimes", nargs="*", default=["torch", "onnxruntime"], choices=["torch", "onnxruntime"],
+                        help="what runs the stem and head on the CPU, one table row pair each")
     args = parser.parse_args()
     sequence = DATA / args.sequence
     if not sequence.is_dir():
