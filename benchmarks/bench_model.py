@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_model.py                 # both presets, 2 threads
     .venv/bin/python benchmarks/bench_model.py --preset tiny --iters 50
+    .venv/bin/python benchmarks/bench_model.py --runtime onnxruntime   # stem and head in onnxruntime, as the tracker
 
 Each preset runs in its own process so that its peak RSS is its own. Weights are random (speed does not
 depend on them). The figures depend on the machine and on its load: say which machine and how loaded.
@@ -21,6 +22,7 @@ from typing import Callable
 import torch
 
 from mambatrack_ros.model import build_model, get_preset
+from mambatrack_ros.model.onnx_parts import use_onnxruntime
 from mambatrack_ros.model.selective_scan import fast_scan_available
 
 
@@ -45,11 +47,12 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def bench(preset: str, iters: int, threads: int) -> None:
+def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     logging.basicConfig(level=logging.ERROR)
     model = build_model(get_preset(preset)).eval()
+    runs_on = "onnxruntime" if use_onnxruntime(model, runtime) else "torch"
     cfg = model.config
     template = torch.rand(1, 3, cfg.template_size, cfg.template_size) * 0.3
     search = torch.rand(1, 3, cfg.search_size, cfg.search_size) * 0.3
@@ -85,7 +88,7 @@ def bench(preset: str, iters: int, threads: int) -> None:
     scan = "compiled CPU kernel" if fast_scan_available() else "REFERENCE (slow) scan"
     load = os.getloadavg()[0]
     print(f"\n== preset {preset}: {threads} threads, torch {torch.__version__}, scan: {scan}, "
-          f"load average {load:.1f} on {os.cpu_count()} CPUs")
+          f"stem and head: {runs_on}, load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"{'':<42} {'wall ms':>9} {'cpu ms':>9}")
     for name, (wall, cpu) in rows.items():
         print(f"{name:<42} {wall:9.2f} {cpu:9.2f}")
@@ -101,12 +104,15 @@ def main() -> int:
     parser.add_argument("--preset", choices=["tiny", "paper"], help="one preset, in this process")
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--runtime", choices=["torch", "onnxruntime"], default="torch",
+                        help="what runs the stem and head (TrackerConfig.runtime)")
     args = parser.parse_args()
     if args.preset:
-        bench(args.preset, args.iters, args.threads)
+        bench(args.preset, args.iters, args.threads, args.runtime)
         return 0
     for preset, iters in (("tiny", args.iters), ("paper", max(3, args.iters // 5))):
-        cmd = [sys.executable, __file__, "--preset", preset, "--iters", str(iters), "--threads", str(args.threads)]
+        cmd = [sys.executable, __file__, "--preset", preset, "--iters", str(iters), "--threads", str(args.threads),
+               "--runtime", args.runtime]
         subprocess.run(cmd, check=True)
     return 0
 
