@@ -14,7 +14,8 @@ from torch.utils.data import Dataset
 from mambatrack_ros.datasets.darken import DarkenConfig, apply_params, sample_params
 from mambatrack_ros.tracking.crops import box_to_crop, sample_target
 from mambatrack_ros.tracking.gating import crop_brightness
-from mambatrack_ros.training.sources import Box, RawPair, Source
+from mambatrack_ros.training.sources import RawPair, Source
+from mambatrack_ros.types import Box
 
 
 @dataclass(frozen=True)
