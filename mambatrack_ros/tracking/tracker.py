@@ -99,7 +99,6 @@ class Tracker:
         self._prompt = ""
         self._text_feat: torch.Tensor | None = None
         self._template_crop: np.ndarray | None = None
-        self._template_image: torch.Tensor | None = None  # the plain template crop as the network takes it
         self._templates: dict[bool, torch.Tensor] = {}  # its stem features, keyed by "enhanced"
         self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
         self._box: Box | None = None
@@ -144,9 +143,8 @@ class Tracker:
             crop, _, pad_mask = sample_target(frame, box, cfg.template_factor, self._model.config.template_size)
             brightness = crop_brightness(crop, pad_mask)
             enhanced = should_enhance(cfg.enhance_mode, brightness, cfg.enhance_threshold)
-            self._template_crop, self._template_image = crop, self._to_tensor(crop)
             cropped = time.perf_counter()
-            self._templates = {}
+            self._template_crop, self._templates = crop, {}
             for domain in (False, True) if cfg.enhance_mode is not EnhanceMode.NEVER else (False,):
                 self._template(domain)  # both here, once, so a dark frame later costs no more
             self._sync()
@@ -215,7 +213,7 @@ class Tracker:
         with self._lock:
             self._monitor.stop()
             self._scan = None
-            self._template_crop = self._template_image = None
+            self._template_crop = None
             self._templates = {}
             self._box = self._confident_box = self._start_box = None
 
@@ -223,8 +221,8 @@ class Tracker:
         """Apply a new configuration without losing the track where possible.
 
         Thresholds, modes and factors apply from the next frame (``template_factor`` from the next start).
-        A new checkpoint, preset or device loads or moves the network, then rebuilds the template tensors
-        and the language feature for it. A checkpoint that fails to load changes nothing.
+        A new checkpoint, preset, device or runtime loads or moves the network, then rebuilds the template
+        features and the language feature for it. A checkpoint that fails to load changes nothing.
         """
         with self._lock:  # loading and moving stay outside inference mode: a model injected for training
             old = self._config  # must keep ordinary (trainable) parameters
@@ -247,9 +245,7 @@ class Tracker:
             with torch.inference_mode():
                 self._windows = {}
                 self._text_feat = self._encode(self._prompt)
-                self._templates = {}  # the features follow on demand
-                if self._template_crop is not None:
-                    self._template_image = self._to_tensor(self._template_crop)
+                self._templates = {}  # the features follow on demand, from the kept crop
 
     # --- internals ----------------------------------------------------------------------------------------
 
@@ -287,7 +283,7 @@ class Tracker:
         template. Computed once per track and domain.
         """
         if enhanced not in self._templates:
-            image = self._template_image
+            image = self._to_tensor(self._template_crop)
             self._templates[enhanced] = self._model.template_features(
                 self._model.enhance(image) if enhanced else image)
         return self._templates[enhanced]
