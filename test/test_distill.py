@@ -59,9 +59,10 @@ def test_the_stem_is_frozen_then_trained_at_its_own_rate():
     at_step(0)
     cfg = TrainConfig(lr=1e-3, stem_lr_mult=0.1, backbone_lr_mult=1.0)
     groups = param_groups(objective, cfg, scheduled=("model.backbone.stem.",))
-    stem = {id(p) for p in model.backbone.stem.parameters()}
+    pretrained = [*model.backbone.stem.parameters(), *model.backbone.ban.head.parameters()]
     in_stem_groups = {id(p) for g in groups if g["name"].startswith("stem") for p in g["params"]}
-    assert in_stem_groups == stem, "the frozen stem must still be in the optimiser, to be unfrozen later"
+    assert in_stem_groups == {id(p) for p in pretrained}, \
+        "the frozen stem must still be in the optimiser, to be unfrozen later, with the ban aid's NanoTrack head"
     assert all(g["lr"] == pytest.approx(1e-4) for g in groups if g["name"].startswith("stem"))
     assert not any(p.requires_grad for p in model.backbone.stem.parameters())
     at_step(2)

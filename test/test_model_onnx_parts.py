@@ -26,9 +26,13 @@ def crops() -> tuple[torch.Tensor, torch.Tensor]:
 def test_swapped_parts_match_torch(preset: str, crops, tmp_path) -> None:
     torch.manual_seed(0)
     path = tmp_path / "w.pt"
-    save_checkpoint(path, build_model(get_preset(preset)))
+    model = build_model(get_preset(preset))
+    if model.backbone.ban is not None:  # its projection starts at zero: make its output count
+        torch.nn.init.normal_(model.backbone.ban.proj.weight, std=0.05)
+    save_checkpoint(path, model)
     reference, swapped = load_checkpoint(path).eval(), load_checkpoint(path).eval()
-    assert use_onnxruntime(swapped) == ["backbone.stem", "head.ctr", "head.offset", "head.size"]
+    parts = ["backbone.stem", "head.ctr", "head.offset", "head.size"]
+    assert use_onnxruntime(swapped) == parts + (["backbone.ban"] if model.backbone.ban is not None else [])
     assert isinstance(swapped.backbone.stem, OnnxPart)
     template, search = crops
     with torch.inference_mode():  # batch 2 and both crop sizes go through the one dynamic graph

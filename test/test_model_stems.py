@@ -76,7 +76,7 @@ def test_a_file_that_is_no_state_dict_is_refused(tmp_path):
 
 def test_the_tiny_preset_reads_the_stem_maps_as_its_tokens():
     config = get_preset("tiny")
-    assert (config.stem, config.match) == ("nanotrack_v3", "pixelwise")
+    assert (config.stem, config.match) == ("nanotrack_v3", "pixelwise+ban")
     model = build_model(config.replace(depth=1, lm_layers=1)).eval()
     with torch.no_grad():
         feat = model.backbone.stem(torch.rand(1, 3, 256, 256))

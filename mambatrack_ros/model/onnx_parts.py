@@ -2,8 +2,9 @@
 
 Why: at batch 1, eager PyTorch spends most of a small convolutional network's time between its ops, and
 onnxruntime runs the same graph 3-4 times faster (the NanoTrack v3 stem on a 256 crop: 5.7 against 21.5 ms
-on this loaded 2-core machine). Only the parts without a selective scan are exported: the visual stem and
-the head's three towers. The Mamba layers stay in torch with the compiled scan kernel.
+on this loaded 2-core machine). Only the parts without a selective scan are exported: the visual stem, the
+``ban`` matching aid and the centre head's three towers. The Mamba layers stay in torch with the compiled scan
+kernel.
 
 The graphs are exported from the weights just loaded, when the tracker loads its checkpoint (about 1-3 s),
 so nothing has to be kept in step with the ``.pt`` file. A part that fails to export stays in torch, with
@@ -30,27 +31,29 @@ class OnnxPart(nn.Module):
     def __init__(self, session: object, name: str) -> None:
         super().__init__()
         self.session, self.name = session, name
-        self._input = session.get_inputs()[0].name
+        self._inputs = [value.name for value in session.get_inputs()]
 
-    def forward(self, x: Tensor) -> Tensor:
-        (out,) = self.session.run(None, {self._input: x.detach().float().contiguous().numpy()})
+    def forward(self, *xs: Tensor) -> Tensor:
+        feeds = {name: x.detach().float().contiguous().numpy() for name, x in zip(self._inputs, xs)}
+        (out,) = self.session.run(None, feeds)
         return torch.from_numpy(out)
 
     def extra_repr(self) -> str:
         return f"{self.name}, onnxruntime"
 
 
-def export_part(module: nn.Module, example: Tensor, name: str, threads: int) -> OnnxPart:
-    """``module`` as an onnxruntime session; batch, height and width stay dynamic (one graph for template
-    and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE).
+def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str, threads: int) -> OnnxPart:
+    """``module`` as an onnxruntime session; batch, height and width of each input stay dynamic (one graph for
+    template and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE).
     """
     import onnxruntime as ort
 
     buffer = io.BytesIO()
+    names = [f"x{i}" for i in range(len(examples))]
     with warnings.catch_warnings():  # the TorchScript exporter is deprecated; the new one needs onnxscript
         warnings.simplefilter("ignore")
-        torch.onnx.export(module.eval(), (example,), buffer, input_names=["x"], output_names=["y"],
-                          dynamic_axes={"x": {0: "batch", 2: "height", 3: "width"}}, dynamo=False)
+        torch.onnx.export(module.eval(), examples, buffer, input_names=names, output_names=["y"],
+                          dynamic_axes={n: {0: "batch", 2: "height", 3: "width"} for n in names}, dynamo=False)
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
@@ -79,8 +82,11 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     start = time.perf_counter()
     cfg, threads = model.config, torch.get_num_threads()
     feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
-    parts = {"backbone.stem": torch.zeros(1, 3, cfg.search_size, cfg.search_size),
-             "head.ctr": feat, "head.offset": feat, "head.size": feat}
+    feat_z = torch.zeros(1, cfg.embed_dim, cfg.template_size // cfg.stride, cfg.template_size // cfg.stride)
+    parts = {"backbone.stem": (torch.zeros(1, 3, cfg.search_size, cfg.search_size),),
+             "head.ctr": (feat,), "head.offset": (feat,), "head.size": (feat,)}
+    if model.backbone.ban is not None:
+        parts["backbone.ban"] = (feat_z, feat)
     swapped = []
     for name, example in parts.items():
         parent_name, _, attr = name.rpartition(".")

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 STEMS = ("patch", "nanotrack_v3")
-MATCHES = ("none", "pixelwise")
+MATCHES = ("none", "pixelwise", "ban", "pixelwise+ban")
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,8 @@ class ModelConfig:
     search_size: int = 256
     stride: int = 16
     # visual stem: "patch" (Vim-S's 16x16 patch embedding) or "nanotrack_v3" (pretrained MobileNetV3, 96 ch);
-    # match: "none" or "pixelwise" (template-search cosine similarity added to the search tokens)
+    # match: "none", "pixelwise" (template-search cosine similarity added to the search tokens), "ban" (NanoTrack
+    # v3's pretrained head's maps added to them; nanotrack_v3 stem only) or "pixelwise+ban" (both)
     stem: str = "patch"
     match: str = "none"
     # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
@@ -74,6 +75,12 @@ class ModelConfig:
                              f"embed_dim={self.embed_dim}, stride={self.stride}")
         if self.match not in MATCHES:
             raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
+        if "ban" in self.match and self.stem != "nanotrack_v3":
+            raise ValueError(f"ModelConfig.match={self.match!r} reads NanoTrack v3's head, which needs the "
+                             f"nanotrack_v3 stem, not {self.stem!r}")
+        if "ban" in self.match and self.template_size // self.stride != 8:
+            raise ValueError(f"ModelConfig.match={self.match!r}: NanoTrack v3's head correlates an 8x8 template "
+                             f"map, got template_size={self.template_size} at stride {self.stride}")
         if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
             raise ValueError(f"ModelConfig.mlle_scale={self.mlle_scale!r} must be an integer >= 1 "
                              "(1: full resolution)")
@@ -129,7 +136,7 @@ PAPER = ModelConfig()
 TINY = ModelConfig(
     preset="tiny",
     stem="nanotrack_v3",
-    match="pixelwise",
+    match="pixelwise+ban",
     embed_dim=96,
     depth=4,
     d_state=8,

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .ban import BanMatch
 from .mamba import BiMambaMixer, Block, RMSNorm, init_mamba_weights, run_blocks
 from .presets import ModelConfig
 from .stems import PatchStem, PixelwiseMatch, build_stem
@@ -23,19 +24,23 @@ log = logging.getLogger(__name__)
 
 
 class VisionMambaEncoder(nn.Module):
-    """H_z, H_x = Vim([stem(z) + pos_z; stem(x) + pos_x (+ match(z, x))]); returns all Nz + Nx normed tokens.
+    """H_z, H_x = Vim([stem(z) + pos_z; stem(x) + pos_x (+ match(z, x) + ban(z, x))]); returns all Nz + Nx normed
+    tokens.
 
     ``stem(z)`` is passed in: the template does not change within a track, so a tracker computes it once.
 
-    The stem (``stems.build_stem``) and the optional matching aid are built by ``build_model`` and passed in.
+    The stem (``stems.build_stem``) and the optional matching aids (``PixelwiseMatch``, ``ban.BanMatch``) are
+    built by ``build_model`` and passed in.
     """
 
-    def __init__(self, config: ModelConfig, stem: nn.Module, match: nn.Module | None = None) -> None:
+    def __init__(self, config: ModelConfig, stem: nn.Module, match: nn.Module | None = None,
+                 ban: nn.Module | None = None) -> None:
         super().__init__()
         dim = config.embed_dim
         self.num_template_tokens = config.num_template_tokens
         self.stem = stem
         self.match = match
+        self.ban = ban
         self.pos_embed_z = nn.Parameter(torch.zeros(1, config.num_template_tokens, dim))
         self.pos_embed_x = nn.Parameter(torch.zeros(1, config.num_search_tokens, dim))
         # Vim's inter_dpr: rates rise linearly to drop_path; block i gets rate i-1 (it drops the incoming add)
@@ -67,13 +72,17 @@ class VisionMambaEncoder(nn.Module):
         x = feat_x.flatten(2).transpose(1, 2) + self.pos_embed_x
         if self.match is not None:
             x = x + self.match(feat_z, feat_x)
+        if self.ban is not None:
+            x = x + self.ban(feat_z, feat_x)
         return run_blocks(self.layers, self.norm_f, torch.cat([z, x], dim=1))
 
 
 def build_encoder(config: ModelConfig) -> VisionMambaEncoder:
-    """The encoder with the stem and matching aid ``config`` names (freshly initialised)."""
-    match = PixelwiseMatch(config.num_template_tokens, config.embed_dim) if config.match == "pixelwise" else None
-    return VisionMambaEncoder(config, build_stem(config.stem, config.stride, config.embed_dim), match)
+    """The encoder with the stem and matching aids ``config`` names (freshly initialised)."""
+    aids = config.match.split("+")
+    match = PixelwiseMatch(config.num_template_tokens, config.embed_dim) if "pixelwise" in aids else None
+    ban = BanMatch(config.embed_dim) if "ban" in aids else None
+    return VisionMambaEncoder(config, build_stem(config.stem, config.stride, config.embed_dim), match, ban)
 
 
 def _patch_grid(pos_embed: Tensor, path: str | Path) -> Tensor:

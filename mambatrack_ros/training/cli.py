@@ -14,6 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from mambatrack_ros.model.ban import load_nanotrack_head
 from mambatrack_ros.model.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -84,6 +85,9 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
     trk.add_argument("--stem-weights", default="", metavar="PTH",
                      help="nanotrackv3.pth: load the pretrained stem (presets with the nanotrack_v3 stem)")
+    trk.add_argument("--ban-weights", default="", metavar="PTH",
+                     help="nanotrackv3.pth: load its head into the ban matching aid (match pixelwise+ban or ban), "
+                          "read through the stem's own 1x1 projection")
     trk.add_argument("--stem-freeze-steps", type=int, default=0, help="steps with the stem frozen at the start")
     trk.add_argument("--stem-lr-mult", type=float, default=TrainConfig().stem_lr_mult,
                      help="the stem's lr factor once it trains")
@@ -125,13 +129,15 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,
                        dark_prob=getattr(args, "dark_prob", 0.0), enhance_prob=getattr(args, "enhance_prob", 0.0),
                        distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
-                       stem_weights=getattr(args, "stem_weights", ""),
+                       stem_weights=getattr(args, "stem_weights", ""), ban_weights=getattr(args, "ban_weights", ""),
                        stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
                        stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every)
 
 
 def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
-    """The resumed model, or the preset built fresh, warm-started from --init and given the --stem-weights."""
+    """The resumed model, or the preset built fresh, warm-started from --init and given the --stem-weights, then
+    the --ban-weights (which read the stem's projection, so they come last).
+    """
     if resumed is not None:
         return resumed
     model = build_model(get_preset(cfg.preset))
@@ -142,6 +148,10 @@ def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.de
             raise ValueError(f"--stem-weights: preset {cfg.preset!r} has the {model.config.stem!r} stem, "
                              "not nanotrack_v3")
         load_nanotrack_stem(model.backbone.stem, cfg.stem_weights)
+    if cfg.ban_weights:
+        if model.backbone.ban is None:
+            raise ValueError(f"--ban-weights: preset {cfg.preset!r} has match {model.config.match!r}, without ban")
+        load_nanotrack_head(model.backbone.ban, cfg.ban_weights, model.backbone.stem.neck)
     return model.to(device)
 
 

@@ -59,6 +59,7 @@ class TrainConfig:
     distill: str = ""  # stage 2: nanotrackv3.pth, the day teacher of the stem distillation ("" = off)
     distill_weight: float = 1.0
     stem_weights: str = ""  # nanotrackv3.pth: the pretrained stem of a model built fresh or from --init
+    ban_weights: str = ""  # nanotrackv3.pth: the pretrained head of the ban matching aid (after the stem's)
     stem_freeze_steps: int = 0  # steps with the pretrained stem frozen
     stem_lr_mult: float = 0.1  # the stem's lr factor once it trains (NanoTrack: 0.1 for its backbone)
     val_every: int = 0  # steps between validations (0: only at the end)
@@ -97,8 +98,12 @@ def teardown_distributed() -> None:
         dist.destroy_process_group()
 
 
+PRETRAINED_PARTS = (".backbone.stem.", ".backbone.ban.head.")
+
+
 def param_groups(model: nn.Module, cfg: TrainConfig, scheduled: tuple[str, ...] = ()) -> list[dict]:
-    """AdamW groups: the visual stem at `lr * stem_lr_mult`, the rest of the backbone at
+    """AdamW groups: the pretrained parts (the visual stem, the ban aid's NanoTrack head) at `lr * stem_lr_mult`,
+    the rest of the backbone at
     `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D (Mamba's convention).
 
     Frozen parameters are left out, except those under a `scheduled` prefix: a stage unfreezes them later
@@ -109,7 +114,8 @@ def param_groups(model: nn.Module, cfg: TrainConfig, scheduled: tuple[str, ...] 
         if not p.requires_grad and not (scheduled and name.startswith(scheduled)):
             continue
         no_decay = p.ndim <= 1 or name.endswith(("A_log", ".D", "A_b_log", ".D_b")) or "pos_embed" in name
-        part = "stem" if ".backbone.stem." in f".{name}" else "backbone" if "backbone" in name else "rest"
+        pretrained = any(prefix in f".{name}" for prefix in PRETRAINED_PARTS)
+        part = "stem" if pretrained else "backbone" if "backbone" in name else "rest"
         groups.setdefault((part, no_decay), []).append(p)
     mult = {"stem": cfg.stem_lr_mult, "backbone": cfg.backbone_lr_mult, "rest": 1.0}
     return [{"params": ps, "lr": cfg.lr * mult[part], "weight_decay": 0.0 if nd else cfg.weight_decay,

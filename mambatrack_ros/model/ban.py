@@ -1,0 +1,184 @@
+"""NanoTrack v3's pretrained matching head (its BAN head) as a matching aid on the search tokens.
+
+Why: the Vim layers, CMM and centre head are trained here on a few real sequences, and they learn to match
+less well than NanoTrack's head, which was trained for tracking on millions of pairs. ``BanMatch`` runs that
+head on the template and search stem maps and hands its output (the classification and box towers' features,
+the foreground logit and the log box distances of every position) to the search tokens through one linear
+layer, zero at the start, so a model warm-started from one without it begins exactly where that one was.
+
+``BanHead`` is written to upstream's key layout (``corr_dw_reg``, ``cls_tower.N``, ... of ``ban_head.*`` in
+HonglinChu/SiamTrackers ``nanotrack/models/head/ban_v3.py``, Apache-2.0), so ``load_nanotrack_head`` copies
+the file as is. Its depth-wise correlation is a sum over the kernel's 16 offsets instead of upstream's
+grouped convolution over the batch, so the ONNX export keeps a dynamic batch.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .stems import NANOTRACK_V3_CHANNELS, _read_upstream
+from .weights_io import CheckpointError, load_into, state_dict_from
+
+CORRELATION_CHANNELS = 64  # upstream's pixel-wise correlation: one channel per position of the 8x8 template
+TOWER_LAYERS = 6
+BAN_FEATURES = 2 * NANOTRACK_V3_CHANNELS + 1 + 4  # both towers, the foreground logit, log box distances
+
+
+def _pointwise(channels: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(channels, channels, 1), nn.BatchNorm2d(channels))
+
+
+class DepthwiseCorrelation(nn.Module):
+    """Upstream ``DepthwiseXCorr``: the template's centre 4x4 slid over the search map (padding 1)."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv_kernel = _pointwise(channels)
+        self.conv_search = _pointwise(channels)
+
+    def forward(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        side = feat_z.shape[-1]
+        lo = (side - 4) // 2 if side > 4 else 0  # upstream's crop: rows and columns 2..5 of the 8x8 map
+        kernel = self.conv_kernel(feat_z[:, :, lo:lo + 4, lo:lo + 4])
+        search = F.pad(self.conv_search(feat_x), (1, 1, 1, 1))
+        k = kernel.shape[-1]
+        out_h, out_w = search.shape[-2] - k + 1, search.shape[-1] - k + 1
+        out = search.new_zeros(search.shape[0], search.shape[1], out_h, out_w)
+        for row in range(k):
+            for col in range(k):
+                out = out + search[:, :, row:row + out_h, col:col + out_w] * kernel[:, :, row:row + 1, col:col + 1]
+        return out
+
+
+class ChannelAttention(nn.Module):
+    """Upstream ``CAModule``: squeeze-excite with a 1x1-conv bottleneck of full width."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Conv2d(channels, channels, 1)
+        self.fc2 = nn.Conv2d(channels, channels, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x * torch.sigmoid(self.fc2(F.relu(self.fc1(x.mean(dim=(2, 3), keepdim=True)))))
+
+
+class PixelwiseCorrelation(nn.Module):
+    """Upstream ``PixelwiseXCorr``: each search position's dot product with the 64 template positions."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.CA_layer = ChannelAttention(CORRELATION_CHANNELS)
+        self.conv_kernel = _pointwise(channels)
+        self.conv_search = _pointwise(channels)
+        c = CORRELATION_CHANNELS
+        self.conv = nn.Sequential(nn.Conv2d(c, c, 2, groups=c, bias=False), nn.BatchNorm2d(c), nn.ReLU6(),
+                                  nn.Conv2d(c, c, 1), nn.BatchNorm2d(c))
+
+    def forward(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        kernel = self.conv_kernel(feat_z).flatten(2)  # (B, C, Nz)
+        search = self.conv_search(feat_x)
+        b, _, h, w = search.shape
+        corr = torch.bmm(kernel.transpose(1, 2), search.flatten(2)).view(b, -1, h, w)
+        return self.conv(self.CA_layer(corr))
+
+
+def _tower(channels: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for _ in range(TOWER_LAYERS):
+        layers += [nn.Conv2d(channels, channels, 3, padding=1, groups=channels, bias=False),
+                   nn.BatchNorm2d(channels), nn.ReLU6(),
+                   nn.Conv2d(channels, channels, 1, bias=False), nn.BatchNorm2d(channels)]
+    return nn.Sequential(*layers)
+
+
+class BanHead(nn.Module):
+    """NanoTrack v3's head: (template 8x8, search 16x16 backbone maps) -> towers, logits, box distances (15x15)."""
+
+    def __init__(self, channels: int = NANOTRACK_V3_CHANNELS) -> None:
+        super().__init__()
+        self.corr_dw_reg = DepthwiseCorrelation(channels)
+        self.corr_pw_reg = PixelwiseCorrelation(channels)
+        self.corr_dw_cls = DepthwiseCorrelation(channels)
+        self.corr_pw_cls = PixelwiseCorrelation(channels)
+        self.cls_tower = _tower(channels)
+        self.bbox_tower = _tower(channels)
+        self.cls_logits = nn.Sequential(nn.Conv2d(channels, 2, 1))
+        self.bbox_pred = nn.Sequential(nn.Conv2d(channels, 4, 1))
+        self.down_reg = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
+        self.down_cls = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
+
+    def towers(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
+        """The classification and box towers' output maps (B, C, 15, 15)."""
+        cls = self.down_cls(torch.cat([self.corr_pw_cls(feat_z, feat_x), self.corr_dw_cls(feat_z, feat_x)], 1))
+        reg = self.down_reg(torch.cat([self.corr_pw_reg(feat_z, feat_x), self.corr_dw_reg(feat_z, feat_x)], 1))
+        return self.cls_tower(cls), self.bbox_tower(reg)
+
+    def forward(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
+        """Upstream's outputs: logits (B, 2, 15, 15) (background, foreground) and exp'd box distances (B, 4, ...)."""
+        cls, reg = self.towers(feat_z, feat_x)
+        return self.cls_logits(cls), torch.exp(self.bbox_pred(reg))
+
+    def train(self, mode: bool = True) -> "BanHead":
+        super().train(mode)  # as the stem: batch statistics of small, half-darkened batches would undo upstream's
+        for module in self.modules():
+            if isinstance(module, nn.BatchNorm2d):
+                module.eval()
+        return self
+
+
+class BanMatch(nn.Module):
+    """``BanHead`` on the stem maps -> a (B, Hx * Wx, dim) offset for the search tokens (zero at the start).
+
+    The head's 15x15 grid lies between the 16x16 tokens (its cells are centred on the tokens' corners), so
+    each token takes the mean of the up to four cells around it.
+    """
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.head = BanHead()
+        self.proj = nn.Linear(BAN_FEATURES, dim)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        cls, reg = self.head.towers(feat_z, feat_x)
+        logits = self.head.cls_logits(cls)
+        maps = torch.cat([cls, reg, logits[:, 1:] - logits[:, :1], self.head.bbox_pred(reg)], dim=1)
+        on_tokens = F.avg_pool2d(F.pad(maps, (1, 1, 1, 1), mode="replicate"), 2, stride=1)
+        return self.proj(on_tokens.flatten(2).transpose(1, 2))
+
+
+def load_nanotrack_head(match: BanMatch, path: str | Path, neck: nn.Sequential | None = None) -> None:
+    """Copy NanoTrack v3's ``ban_head.*`` (``nanotrackv3.pth``) into ``match.head``.
+
+    Upstream's head reads the backbone's output; ours reads the stem's, which has a learned 1x1 conv + BN
+    (``neck``) after the backbone. Given that ``neck``, its inverse is folded into the head's first 1x1
+    convolutions, so the head computes on the stem's maps exactly what upstream's computes on the backbone's.
+    """
+    state = state_dict_from(_read_upstream(path), path, keys=("state_dict", "model"))
+    mapped = {key.removeprefix("module.").removeprefix("ban_head."): value for key, value in state.items()
+              if key.removeprefix("module.").startswith("ban_head.")}
+    if not mapped:
+        raise CheckpointError(f"{path}: no 'ban_head.*' keys; is this a NanoTrack v3 state dict?")
+    load_into(match.head, mapped, path, "NanoTrack v3 head into the ban matching aid")
+    if neck is not None:
+        _fold_inverse(match.head, neck)
+
+
+def _fold_inverse(head: BanHead, neck: nn.Sequential) -> None:
+    """Make every 1x1 conv that reads the backbone map read ``neck(map)`` instead: W' = W A^-1, b' = b - W' c."""
+    conv, bn = neck[0], neck[1]
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    a = scale[:, None] * conv.weight[:, :, 0, 0]
+    c = bn.bias - scale * bn.running_mean + (scale * conv.bias if conv.bias is not None else 0.0)
+    a_inv = torch.linalg.inv(a.double())
+    with torch.no_grad():
+        for name in ("corr_dw_reg", "corr_pw_reg", "corr_dw_cls", "corr_pw_cls"):
+            for part in ("conv_kernel", "conv_search"):
+                first = getattr(getattr(head, name), part)[0]
+                weight = first.weight[:, :, 0, 0].double() @ a_inv
+                first.bias -= (weight @ c.double()).to(first.bias.dtype)
+                first.weight.copy_(weight.to(first.weight.dtype)[:, :, None, None])
