@@ -88,3 +88,24 @@ def test_presets_name_the_aid() -> None:
     assert build_model(get_preset("tiny").replace(match="pixelwise")).backbone.ban is None
     with pytest.raises(ValueError, match="needs the nanotrack_v3 stem"):
         get_preset("paper").replace(match="ban")
+
+
+def test_training_loads_the_head_after_the_stem(pth, stem_maps) -> None:
+    """``--stem-weights`` then ``--ban-weights``: the head reads the loaded stem's maps as upstream's head reads
+    its backbone's; a preset without the aid is refused with its match named.
+    """
+    from mambatrack_ros.training.cli import _initial_model
+    from mambatrack_ros.training.runtime import TrainConfig
+
+    _, feat_z, feat_x = stem_maps
+    model = _initial_model(TrainConfig(preset="tiny", stem_weights=str(pth), ban_weights=str(pth)), None,
+                           torch.device("cpu")).eval()
+    reference = BanMatch(96)
+    load_nanotrack_head(reference, pth)
+    neck = model.backbone.stem.neck
+    with torch.no_grad():
+        want = reference.head.eval()(feat_z, feat_x)[0]
+        got = model.backbone.ban.head(neck(feat_z), neck(feat_x))[0]
+    torch.testing.assert_close(got, want, atol=1e-3 * float(want.abs().max()), rtol=0)
+    with pytest.raises(ValueError, match="match 'none', without ban"):
+        _initial_model(TrainConfig(preset="paper", ban_weights=str(pth)), None, torch.device("cpu"))

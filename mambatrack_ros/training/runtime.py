@@ -26,6 +26,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from mambatrack_ros import __version__
 from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from mambatrack_ros.runtime_threads import apply_threads
 from mambatrack_ros.training.plot import plot_curves
 
 log = logging.getLogger(__name__)
@@ -207,8 +208,8 @@ class _StopFlag:
 
 def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage], resume: str = "") -> Path:
     """Train until `cfg.steps`; returns the path of the final checkpoint (`last.pt` under `cfg.out`)."""
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    if cfg.threads:  # 0 leaves torch's default, as a plain training script would
+        apply_threads(cfg.threads)
     d = setup_distributed()
     log.info("%s stage: rank %d of world %d on %s", cfg.stage, d.rank, d.world, d.device)
     out = Path(cfg.out)
