@@ -7,7 +7,7 @@ import yaml
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.convert import main as convert_main
-from mambatrack_ros.bag.io import BagError, BagReader, BagWriter
+from mambatrack_ros.bag.io import BagError, BagReader, BagThread, BagWriter
 from mambatrack_ros.bag.replay import choose_image_topic
 from mambatrack_ros.bag.tracking_bag import DEFAULT_START_NS, write_tracking_bag
 from msg_adapters import frame_of, make_header, make_string, roi_to_box, stamp_ns, string_text
@@ -97,6 +97,28 @@ def test_writer_refuses_to_overwrite(tmp_path):
     _bag(tmp_path / "x")
     with pytest.raises(BagError, match="already exists"):
         BagWriter(tmp_path / "x")
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_bag_thread_writes_in_order_and_reports_failures(tmp_path, storage, caplog):
+    strict = BagThread(tmp_path / "strict", storage, strict=True, max_queue=2)
+    for i in range(5):  # more than the queue holds: put() waits for the thread instead of failing
+        strict.write(T.PROMPT, DEFAULT_START_NS + i, make_string(f"prompt {i}"))
+    strict.write_raw("/undeclared", DEFAULT_START_NS + 9, b"\x00")
+    with pytest.raises(BagError, match="write_raw on /undeclared failed"):
+        strict.close()
+    with BagReader(tmp_path / "strict") as reader:  # what came before the failure is in the bag, in order
+        assert [string_text(reader.decode(m)) for m in reader.messages([T.PROMPT])] == \
+            [f"prompt {i}" for i in range(5)]
+    lenient = BagThread(tmp_path / "lenient", storage)
+    lenient.write_raw("/undeclared", DEFAULT_START_NS, b"\x00")
+    lenient.write(T.PROMPT, DEFAULT_START_NS + 1, make_string("after"))
+    lenient.close()  # the recorder's writer logs and goes on
+    assert "write_raw on /undeclared failed" in caplog.text
+    with BagReader(tmp_path / "lenient") as reader:
+        assert reader.counts[T.PROMPT] == 1
+    with pytest.raises(BagError, match="already exists"):
+        BagThread(tmp_path / "lenient", storage)
 
 
 def test_convert_synthetic_and_video(tmp_path, capsys):

@@ -12,7 +12,9 @@ from __future__ import annotations
 import importlib
 import logging
 import os
+import queue
 import sys
+import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
@@ -234,3 +236,79 @@ class BagWriter:
     def write_raw(self, topic: str, stamp_ns: int, raw: bytes) -> None:
         """CDR bytes onto a declared topic."""
         self._writer.write(self._connections[topic], int(stamp_ns), raw)
+
+
+class BagThread:
+    """Owns a `BagWriter` on a thread of its own and writes what is queued to it, in order.
+
+    Why: sqlite3 connections work only on the thread that made them, a recorder's callback that waits for
+    the disk would hold up the executor, and a replay's frame need not wait for its bag write (copying a
+    1280x720 frame into the bag takes milliseconds the network could use). ``strict=False`` (the recorder)
+    logs a write's error and goes on; ``strict=True`` (the replay) stops writing at the first and raises it
+    from the next call or `close`. ``max_queue`` bounds the memory a slow disk can fill (0 = unbounded).
+    """
+
+    def __init__(self, path: str | Path, storage: str = "mcap", *, strict: bool = False,
+                 max_queue: int = 0) -> None:
+        self.path = Path(path)
+        self.topics: set[str] = set()
+        self._strict = strict
+        self._queue: queue.Queue = queue.Queue(max_queue)
+        self._ready = threading.Event()
+        self._error: BagError | None = None
+        self._thread = threading.Thread(target=self._run, args=(storage,), name="bag-writer", daemon=True)
+        self._thread.start()
+        self._ready.wait()
+        self._raise()
+
+    def _run(self, storage: str) -> None:
+        try:
+            writer = BagWriter(self.path, storage)
+        except BagError as err:
+            self._error = err
+            self._ready.set()
+            return
+        self._ready.set()
+        try:
+            while (item := self._queue.get()) is not None:
+                if self._error is not None:
+                    continue  # strict and failed: drain without writing, so put() never blocks forever
+                op, args = item
+                try:
+                    getattr(writer, op)(*args)
+                except Exception as exc:  # any failure of a write must reach the caller or the log
+                    err = exc if isinstance(exc, BagError) else BagError(
+                        f"bag {self.path}: {op} on {args[0]} failed ({type(exc).__name__}: {exc})")
+                    if self._strict:
+                        self._error = err
+                    else:
+                        log.error("%s", err)
+        finally:
+            writer.close()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def _put(self, op: str, *args: Any) -> None:
+        self._raise()
+        self._queue.put((op, args))
+
+    def add_topic(self, topic: str, msgtype: str, like: Any = None) -> None:
+        self.topics.add(topic)
+        self._put("add_topic", topic, msgtype, like)
+
+    def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
+        """As `BagWriter.write`, serialised on the writer's thread (declares ``topic`` on first use)."""
+        self.topics.add(topic)
+        self._put("write", topic, stamp_ns, msg)
+
+    def write_raw(self, topic: str, stamp_ns: int, raw: bytes) -> None:
+        self._put("write_raw", topic, stamp_ns, raw)
+
+    def close(self, timeout: float = 60.0) -> None:
+        """Write what is queued, finish the bag, and stop the thread; a strict writer's error is raised."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join(timeout)
+        self._raise()

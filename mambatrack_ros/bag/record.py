@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import queue
 import signal
 import sys
 import threading
@@ -25,7 +24,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
-from mambatrack_ros.bag.io import BagError, BagWriter, message_class, typestore
+from mambatrack_ros.bag.io import BagError, BagThread, message_class, typestore
 
 log = logging.getLogger(__name__)
 
@@ -40,54 +39,6 @@ def subscriber_qos(node: Node, topic: str) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                       reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
-
-
-class BagThread:
-    """Owns a BagWriter on a thread of its own and writes what is queued to it, in order.
-
-    sqlite3 connections work only on the thread that made them, and a callback that waits for the disk
-    would hold up the executor; so callbacks only queue. Errors of the writer are logged, not raised into
-    the callbacks.
-    """
-
-    def __init__(self, path: Path, storage: str = "mcap") -> None:
-        self._queue: queue.Queue = queue.Queue()
-        self._ready = threading.Event()
-        self._error: BagError | None = None
-        self._thread = threading.Thread(target=self._run, args=(Path(path), storage), name="bag-writer", daemon=True)
-        self._thread.start()
-        self._ready.wait()
-        if self._error is not None:
-            raise self._error
-
-    def _run(self, path: Path, storage: str) -> None:
-        try:
-            writer = BagWriter(path, storage)
-        except BagError as err:
-            self._error = err
-            self._ready.set()
-            return
-        self._ready.set()
-        try:
-            while (item := self._queue.get()) is not None:
-                op, args = item
-                try:
-                    getattr(writer, op)(*args)
-                except BagError as err:
-                    log.error("%s", err)
-        finally:
-            writer.close()
-
-    def add_topic(self, topic: str, msgtype: str) -> None:
-        self._queue.put(("add_topic", (topic, msgtype)))
-
-    def write_raw(self, topic: str, stamp_ns: int, raw: bytes) -> None:
-        self._queue.put(("write_raw", (topic, stamp_ns, raw)))
-
-    def close(self, timeout: float = 60.0) -> None:
-        """Write what is queued, finish the bag, and stop the thread."""
-        self._queue.put(None)
-        self._thread.join(timeout)
 
 
 class BagRecorder:

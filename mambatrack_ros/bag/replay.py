@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from mambatrack_ros.bag import topics as T
-from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, BagWriter
+from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, BagThread
 from mambatrack_ros.bag.progress import Progress
 from mambatrack_ros.evaluation.metrics import OPEScores, score
 from mambatrack_ros.pipeline import InputError, TrackingPipeline
@@ -39,9 +39,13 @@ from msg_adapters.detections import detection_to_track, detections_to_tracks
 
 log = logging.getLogger(__name__)
 
+WRITE_QUEUE = 32
+"""Messages the bag thread may lag behind the tracker (about a second of 30 Hz frames and their outputs)."""
+
 STAGES = ("read", "decode", "crop", "enhance", "network", "post", "outputs", "write")
 """Per-frame stages the summary times: bag read (all topics), image decode, the tracker's four, messages
-built from the result, bag write (the copied input topics and the outputs)."""
+built from the result, bag write (handing the copied input topics and the outputs to the bag thread, which
+writes them while the next frame is tracked; the summary's total includes the wait for its last writes)."""
 
 
 @dataclass
@@ -178,7 +182,7 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
         pipeline = TrackingPipeline(tracker_config, initial_box=roi, prompt=prompt or "")
         summary = ReplaySummary(str(reader.path), None if output is None else str(output), img_topic,
                                 prompt or "")
-        writer = None if output is None else BagWriter(output, storage)
+        writer = None if output is None else BagThread(output, storage, strict=True, max_queue=WRITE_QUEUE)
         wanted = [t for t in (img_topic, p_topic, r_topic, g_topic) if t]
         stages = summary.stage_ms
         total = reader.counts[img_topic] if max_frames is None else min(max_frames, reader.counts[img_topic])
@@ -288,7 +292,7 @@ def _start_from_groundtruth(pipeline: TrackingPipeline, groundtruth: dict[int, B
     return True
 
 
-def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: BagWriter | None,
+def _process(pipeline: TrackingPipeline, image: object, record_ns: int, writer: BagThread | None,
              summary: ReplaySummary, want_enhanced: bool, want_debug: bool,
              on_frame: Callable[[int, object], None] | None) -> None:
     stamp = message_stamp_ns(image)
