@@ -34,7 +34,7 @@ def test_byte_tokenizer_and_its_vocab_check():
 
 def test_prompt_feature_depends_on_text_and_batches_match_single():
     torch.manual_seed(0)
-    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64)).eval()
+    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64, match="pixelwise")).eval()
     with torch.no_grad():
         car = model.encode_prompt("a white car on the road")
         person = model.encode_prompt("person")
@@ -48,6 +48,6 @@ def test_prompt_feature_depends_on_text_and_batches_match_single():
 
 
 def test_out_of_range_token_ids_are_refused():
-    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64))
+    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64, match="pixelwise"))
     with pytest.raises(ValueError, match="token_ids out of range"):
         model.encode_text(torch.tensor([[5, 300]]))

@@ -120,7 +120,7 @@ def test_vim_wrong_width_lists_mismatched_keys(tmp_path):
 
 
 def _small_tiny():
-    return get_preset("tiny").replace(depth=1, lm_layers=1, template_size=32, search_size=64)
+    return get_preset("tiny").replace(depth=1, lm_layers=1, template_size=32, search_size=64, match="pixelwise")
 
 
 @pytest.mark.parametrize("half", [False, True])
