@@ -15,6 +15,8 @@ import argparse
 import logging
 import os
 
+from mambatrack_ros.runtime_memory import keep_freed_memory
+
 log = logging.getLogger(__name__)
 
 WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
@@ -37,8 +39,11 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
 
 
 def prepare_environment() -> None:
-    """Before torch is imported: no OpenMP spin-wait, unless the user chose a policy."""
+    """Before torch is imported: no OpenMP spin-wait, unless the user chose a policy; and freed frame buffers
+    kept for the next frame (`runtime_memory.keep_freed_memory`), the other per-process setting of the commands.
+    """
     os.environ.setdefault(WAIT_POLICY_ENV, "PASSIVE")
+    keep_freed_memory()
 
 
 def apply_threads(threads: int = 0) -> int:

@@ -60,3 +60,14 @@ def test_default_is_every_cpu_with_passive_waiting_else_one(monkeypatch):
 def test_bad_thread_counts_are_refused_with_the_value(bad):
     with pytest.raises(ValueError, match="threads must be an integer >= 0"):
         apply_threads(bad)
+
+
+def test_freed_frame_buffers_stay_in_the_process():
+    """glibc takes the thresholds (a frame's buffers then come from the heap, not from fresh mappings)."""
+    import platform
+
+    from mambatrack_ros.runtime_memory import keep_freed_memory
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    assert keep_freed_memory() is True
