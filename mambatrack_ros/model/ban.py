@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .stems import NANOTRACK_V3_CHANNELS, _read_upstream
-from .weights_io import CheckpointError, load_into, state_dict_from
+from .stems import NANOTRACK_V3_CHANNELS, RunningStatsBatchNorm, upstream_state
+from .weights_io import CheckpointError, load_into
 
 CORRELATION_CHANNELS = 64  # upstream's pixel-wise correlation: one channel per position of the 8x8 template
 TOWER_LAYERS = 6
@@ -94,8 +94,11 @@ def _tower(channels: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class BanHead(nn.Module):
-    """NanoTrack v3's head: (template 8x8, search 16x16 backbone maps) -> towers, logits, box distances (15x15)."""
+class BanHead(RunningStatsBatchNorm):
+    """NanoTrack v3's head: (template 8x8, search 16x16 backbone maps) -> towers, logits, box distances (15x15).
+
+    Its BatchNorms keep upstream's running statistics, as the stem's do.
+    """
 
     def __init__(self, channels: int = NANOTRACK_V3_CHANNELS) -> None:
         super().__init__()
@@ -120,13 +123,6 @@ class BanHead(nn.Module):
         """Upstream's outputs: logits (B, 2, 15, 15) (background, foreground) and exp'd box distances (B, 4, ...)."""
         cls, reg = self.towers(feat_z, feat_x)
         return self.cls_logits(cls), torch.exp(self.bbox_pred(reg))
-
-    def train(self, mode: bool = True) -> "BanHead":
-        super().train(mode)  # as the stem: batch statistics of small, half-darkened batches would undo upstream's
-        for module in self.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                module.eval()
-        return self
 
 
 class BanMatch(nn.Module):
@@ -158,9 +154,8 @@ def load_nanotrack_head(match: BanMatch, path: str | Path, neck: nn.Sequential |
     (``neck``) after the backbone. Given that ``neck``, its inverse is folded into the head's first 1x1
     convolutions, so the head computes on the stem's maps exactly what upstream's computes on the backbone's.
     """
-    state = state_dict_from(_read_upstream(path), path, keys=("state_dict", "model"))
-    mapped = {key.removeprefix("module.").removeprefix("ban_head."): value for key, value in state.items()
-              if key.removeprefix("module.").startswith("ban_head.")}
+    mapped = {key.removeprefix("ban_head."): value for key, value in upstream_state(path).items()
+              if key.startswith("ban_head.")}
     if not mapped:
         raise CheckpointError(f"{path}: no 'ban_head.*' keys; is this a NanoTrack v3 state dict?")
     load_into(match.head, mapped, path, "NanoTrack v3 head into the ban matching aid")

@@ -82,11 +82,11 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     start = time.perf_counter()
     cfg, threads = model.config, torch.get_num_threads()
     feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
-    feat_z = torch.zeros(1, cfg.embed_dim, cfg.template_size // cfg.stride, cfg.template_size // cfg.stride)
     parts = {"backbone.stem": (torch.zeros(1, 3, cfg.search_size, cfg.search_size),),
              "head.ctr": (feat,), "head.offset": (feat,), "head.size": (feat,)}
     if model.backbone.ban is not None:
-        parts["backbone.ban"] = (feat_z, feat)
+        side = cfg.template_size // cfg.stride
+        parts["backbone.ban"] = (torch.zeros(1, cfg.embed_dim, side, side), feat)
     swapped = []
     for name, example in parts.items():
         parent_name, _, attr = name.rpartition(".")

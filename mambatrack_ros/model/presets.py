@@ -75,10 +75,10 @@ class ModelConfig:
                              f"embed_dim={self.embed_dim}, stride={self.stride}")
         if self.match not in MATCHES:
             raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
-        if "ban" in self.match and self.stem != "nanotrack_v3":
+        if "ban" in self.match_aids and self.stem != "nanotrack_v3":
             raise ValueError(f"ModelConfig.match={self.match!r} reads NanoTrack v3's head, which needs the "
                              f"nanotrack_v3 stem, not {self.stem!r}")
-        if "ban" in self.match and self.template_size // self.stride != 8:
+        if "ban" in self.match_aids and self.template_size // self.stride != 8:
             raise ValueError(f"ModelConfig.match={self.match!r}: NanoTrack v3's head correlates an 8x8 template "
                              f"map, got template_size={self.template_size} at stride {self.stride}")
         if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
@@ -91,6 +91,11 @@ class ModelConfig:
     def feat_size(self) -> int:
         """Side of the search feature map the head predicts on (256 / 16 = 16)."""
         return self.search_size // self.stride
+
+    @property
+    def match_aids(self) -> tuple[str, ...]:
+        """The matching aids ``match`` names: ``()``, ``("pixelwise",)``, ``("ban",)`` or both."""
+        return tuple(aid for aid in self.match.split("+") if aid != "none")
 
     @property
     def num_template_tokens(self) -> int:

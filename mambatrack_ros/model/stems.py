@@ -95,11 +95,24 @@ class InvertedResidual(nn.Module):
         return x + self.conv(x) if self.identity else self.conv(x)
 
 
-class NanoTrackStem(nn.Module):
+class RunningStatsBatchNorm(nn.Module):
+    """A pretrained part whose BatchNorms always use their running statistics, in training mode too: tracking
+    batches are small and half of them are darkened, and the statistics were learned upstream on millions of
+    real crops.
+    """
+
+    def train(self, mode: bool = True) -> "RunningStatsBatchNorm":
+        super().train(mode)
+        for module in self.modules():
+            if isinstance(module, nn.BatchNorm2d):
+                module.eval()
+        return self
+
+
+class NanoTrackStem(RunningStatsBatchNorm):
     """NanoTrack v3 backbone + a 1x1 projection: a 128 template -> 8x8, a 256 search -> 16x16, 96 channels.
 
-    Its BatchNorms always use their running statistics: tracking batches are small and half of them are
-    darkened, and the statistics were learned on millions of real crops.
+    Its BatchNorms always use their running statistics (`RunningStatsBatchNorm`).
     """
 
     def __init__(self) -> None:
@@ -123,13 +136,6 @@ class NanoTrackStem(nn.Module):
 
     def forward(self, img: Tensor) -> Tensor:
         return self.neck(self.backbone(img))
-
-    def train(self, mode: bool = True) -> "NanoTrackStem":
-        super().train(mode)
-        for module in self.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                module.eval()
-        return self
 
 
 class PixelwiseMatch(nn.Module):
@@ -163,10 +169,8 @@ def load_nanotrack_stem(stem: NanoTrackStem, path: str | Path) -> None:
     The head (``ban_head.*``) is not used. A v2 file (48 channels) or any other file fails with the
     mismatched keys named.
     """
-    state = state_dict_from(_read_upstream(path), path, keys=("state_dict", "model"))
     mapped = {}
-    for key, value in state.items():
-        key = key.removeprefix("module.")  # saved from a DataParallel model
+    for key, value in upstream_state(path).items():
         if key.startswith("backbone."):
             mapped[key.removeprefix("backbone.")] = value
         elif key.startswith("neck.downsample."):
@@ -174,6 +178,14 @@ def load_nanotrack_stem(stem: NanoTrackStem, path: str | Path) -> None:
     if not mapped:
         raise CheckpointError(f"{path}: no 'backbone.*' keys; is this a NanoTrack v3 state dict?")
     load_into(stem, mapped, path, "NanoTrack v3 backbone and neck into the visual stem")
+
+
+def upstream_state(path: str | Path) -> dict[str, Tensor]:
+    """The tensors of a NanoTrack ``.pth`` (its ``state_dict``), with a DataParallel ``module.`` prefix removed:
+    what both loaders of upstream's parts (the stem here, the head in ``ban.py``) map from.
+    """
+    state = state_dict_from(_read_upstream(path), path, keys=("state_dict", "model"))
+    return {key.removeprefix("module."): value for key, value in state.items()}
 
 
 def _read_upstream(path: str | Path) -> object:

@@ -79,7 +79,7 @@ class VisionMambaEncoder(nn.Module):
 
 def build_encoder(config: ModelConfig) -> VisionMambaEncoder:
     """The encoder with the stem and matching aids ``config`` names (freshly initialised)."""
-    aids = config.match.split("+")
+    aids = config.match_aids
     match = PixelwiseMatch(config.num_template_tokens, config.embed_dim) if "pixelwise" in aids else None
     ban = BanMatch(config.embed_dim) if "ban" in aids else None
     return VisionMambaEncoder(config, build_stem(config.stem, config.stride, config.embed_dim), match, ban)

@@ -104,8 +104,8 @@ PRETRAINED_PARTS = (".backbone.stem.", ".backbone.ban.head.")
 
 def param_groups(model: nn.Module, cfg: TrainConfig, scheduled: tuple[str, ...] = ()) -> list[dict]:
     """AdamW groups: the pretrained parts (the visual stem, the ban aid's NanoTrack head) at `lr * stem_lr_mult`,
-    the rest of the backbone at
-    `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D (Mamba's convention).
+    the rest of the backbone at `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D (Mamba's
+    convention).
 
     Frozen parameters are left out, except those under a `scheduled` prefix: a stage unfreezes them later
     (`Stage.at_step`), and AdamW skips a parameter while it has no gradient.
