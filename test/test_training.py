@@ -74,6 +74,23 @@ def test_pair_geometry_puts_the_box_on_the_target():
     assert torch.equal(again["search"], ds[3]["search"]), "an item must be a function of its index"
 
 
+def test_aspect_jitter_stretches_the_target_and_its_box_alike():
+    source = ClipSource("box", [moving_box_clip()], max_gap=4)
+    plain = PairDataset([(source, 1.0)], PairConfig(dark_prob=0.0), length=40, seed=1)
+    stretched = PairDataset([(source, 1.0)], PairConfig(dark_prob=0.0, aspect_jitter=0.4), length=40, seed=1)
+    ratios = []
+    for i in range(40):
+        item = stretched[i]
+        x, y, w, h = (item["box"].numpy() * 256).round().astype(int)
+        search = item["search"].permute(1, 2, 0).numpy()
+        assert search[y + 2:y + h - 2, x + 2:x + w - 2].mean() > search.mean() * 1.5, f"item {i}: box off target"
+        ratios.append(float(item["box"][2] / item["box"][3]))
+    true = float(plain[0]["box"][2] / plain[0]["box"][3])  # 24 x 16 on every frame
+    assert all(abs(float(plain[i]["box"][2] / plain[i]["box"][3]) - true) < 0.05 for i in range(10))
+    log_spread = np.log(np.array(ratios) / true)
+    assert log_spread.std() > 0.2 and abs(log_spread.mean()) < 0.25, "the stretch must vary the shape both ways"
+
+
 def test_search_jitter_follows_ostrack_ranges():
     rng = np.random.default_rng(0)
     boxes = np.array([jitter_box((100, 100, 40, 40), rng, 0.25, 3.0) for _ in range(2000)])

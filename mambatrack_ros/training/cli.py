@@ -77,6 +77,9 @@ def parser() -> argparse.ArgumentParser:
     trk = sub.add_parser("tracker", help="stage 2: the tracker (L1 5, GIoU 2, focal 1.5)")
     _common(trk, "tracker")
     trk.add_argument("--dark-prob", type=float, default=0.5, help="share of daylight pairs darkened")
+    trk.add_argument("--aspect-jitter", type=float, default=0.0,
+                     help="log-normal sigma of a stretch of both frames of a pair, so the size head meets new "
+                          "target shapes (0 = off)")
     trk.add_argument("--enhance-prob", type=float, default=0.0,
                      help="share of night pairs passed through the frozen enhancer")
     trk.add_argument("--distill", default="", metavar="PTH",
@@ -127,7 +130,8 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        grad_clip=args.grad_clip, lr_drop_at=args.lr_drop_at, amp=not args.no_amp,
                        workers=args.workers, seed=args.seed, threads=args.threads, log_every=args.log_every,
                        ckpt_every_s=args.ckpt_every_s, data=list(args.data), init=args.init,
-                       dark_prob=getattr(args, "dark_prob", 0.0), enhance_prob=getattr(args, "enhance_prob", 0.0),
+                       dark_prob=getattr(args, "dark_prob", 0.0), aspect_jitter=getattr(args, "aspect_jitter", 0.0),
+                       enhance_prob=getattr(args, "enhance_prob", 0.0),
                        distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
                        stem_weights=getattr(args, "stem_weights", ""), ban_weights=getattr(args, "ban_weights", ""),
                        stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
@@ -200,7 +204,7 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
     val_clips = [c for path in args.val for c in load_val_clips(path)]
     val_clips = val_clips[:args.val_seqs] if args.val_seqs else val_clips
     val_cfg = TrackerConfig(enhance_mode=args.val_enhance)
-    pair_cfg = PairConfig(dark_prob=cfg.dark_prob)
+    pair_cfg = PairConfig(dark_prob=cfg.dark_prob, aspect_jitter=cfg.aspect_jitter)
 
     def build(resumed: nn.Module | None, d: Dist) -> Stage:
         model = _initial_model(cfg, resumed, d.device)

@@ -56,6 +56,7 @@ class TrainConfig:
     data: list[str] = field(default_factory=lambda: ["synthetic:1"])
     init: str = ""  # checkpoint to start from (weights only; e.g. the stage-1 enhancer)
     dark_prob: float = 0.5
+    aspect_jitter: float = 0.0  # log-normal sigma of a pair's stretch (sampling.PairConfig); 0 = off
     enhance_prob: float = 0.0  # stage 2: share of night crops passed through the frozen enhancer
     distill: str = ""  # stage 2: nanotrackv3.pth, the day teacher of the stem distillation ("" = off)
     distill_weight: float = 1.0

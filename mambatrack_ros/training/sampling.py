@@ -5,8 +5,9 @@ sees at training exactly the geometry (context factor, padding, resize) it sees 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -28,6 +29,10 @@ class PairConfig:
     search_factor: float = 4.0
     scale_jitter: float = 0.25
     center_jitter: float = 3.0
+    aspect_jitter: float = 0.0
+    """Log-normal sigma of a stretch of both frames of a pair (wider by sqrt(a), lower by sqrt(a), the area
+    kept): a few real sequences show the size head few target shapes, so it learns theirs instead of
+    reading the shape from the template; stretched pairs show it new ones. 0 = off."""
     dark_prob: float = 0.5
     gray_prob: float = 0.05
     darken: DarkenConfig = DarkenConfig()
@@ -44,6 +49,21 @@ def jitter_box(box: Box, rng: np.random.Generator, scale_jitter: float, center_j
     return (float(c[0] - wh[0] / 2), float(c[1] - wh[1] / 2), float(wh[0]), float(wh[1]))
 
 
+def stretch_pair(pair: RawPair, aspect: float) -> RawPair:
+    """Both frames and boxes of ``pair`` stretched to ``aspect`` times their width-to-height ratio."""
+    sx, sy = float(np.sqrt(aspect)), float(1.0 / np.sqrt(aspect))
+
+    def frame(image: np.ndarray) -> np.ndarray:
+        size = (max(1, round(image.shape[1] * sx)), max(1, round(image.shape[0] * sy)))
+        return cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+
+    def box(b: Box) -> Box:
+        return (b[0] * sx, b[1] * sy, b[2] * sx, b[3] * sy)
+
+    return replace(pair, template=frame(pair.template), search=frame(pair.search),
+                   template_box=box(pair.template_box), search_box=box(pair.search_box))
+
+
 def crop_pair(pair: RawPair, cfg: PairConfig, rng: np.random.Generator
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Template crop, search crop (uint8 RGB), the search-crop GT box (normalised xywh) and the search
@@ -51,6 +71,8 @@ def crop_pair(pair: RawPair, cfg: PairConfig, rng: np.random.Generator
 
     None when the jitter pushed the target out of the search crop (OSTrack resamples those).
     """
+    if cfg.aspect_jitter > 0:
+        pair = stretch_pair(pair, float(np.exp(np.clip(rng.standard_normal(), -2.0, 2.0) * cfg.aspect_jitter)))
     template, _, _ = sample_target(pair.template, pair.template_box, cfg.template_factor, cfg.template_size)
     jittered = jitter_box(pair.search_box, rng, cfg.scale_jitter, cfg.center_jitter)
     search, factor, pad = sample_target(pair.search, jittered, cfg.search_factor, cfg.search_size)
