@@ -42,12 +42,7 @@ REAL_CLIP = ("tracking_eval", "uav123_10fps_building5", 60)  # evaluation-only: 
 REAL_MARGIN = 0.3
 
 
-DARK_REGRESSION = pytest.mark.xfail(strict=True, reason=(
-    "tiny v5 with enhance auto loses this darkened clip (AUC 0.36 against 0.26 standing still; v4: 0.55 on the "
-    "whole sequence). Known and in the model card's Limits; strict, so a file that fixes it must remove this mark"))
-
-
-@pytest.mark.parametrize("darkened", [False, pytest.param(True, marks=DARK_REGRESSION)], ids=["plain", "darkened"])
+@pytest.mark.parametrize("darkened", [False, True], ids=["plain", "darkened"])
 def test_shipped_tiny_follows_a_real_held_out_clip(shared_data, darkened):
     folder, name, frames = REAL_CLIP
     seq = load_sequence(shared_data / folder / name)
@@ -80,9 +75,6 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "with tiny v5 the lost search alone takes the target back in 5 frames on this flight, with re-detection in 16 "
-    "(AUC 0.50 against 0.37). Known and in docs/redetection.md; strict, so a fix must remove this mark"))
 def test_redetection_finds_the_target_again_after_it_left_the_view(one_thread):
     seq = generate_sequence(REDETECT_FLIGHT, REDETECT_SEED)
     back = int(np.flatnonzero(np.isnan(seq.boxes[:, 0]))[-1]) + 1  # the first frame it is in view again
