@@ -89,8 +89,8 @@ def test_config_validates_the_redetect_options(changes, field):
 
 class ColourSpotNet(torch.nn.Module):
     """A network with a known answer, on real tensors: a cell's score is the mean of the prompt's colour
-    channel over its 16x16 pixels (any channel's maximum without a prompt); the box is centred on the cell,
-    sized from the share of the crop in that colour (one square target per crop)."""
+    channel over its 16x16 pixels (any channel's maximum for a prompt naming no colour); the box is centred on
+    the cell, sized from the share of the crop in that colour (one square target per crop)."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -103,9 +103,10 @@ class ColourSpotNet(torch.nn.Module):
     def template_features(self, template: torch.Tensor) -> torch.Tensor:
         return template
 
-    def track(self, template_feat: torch.Tensor, search: torch.Tensor, text_feat: torch.Tensor | None = None) -> dict:
+    def track(self, template_feat: torch.Tensor, search: torch.Tensor, text_feat: torch.Tensor | None = None,
+              size_ref: torch.Tensor | None = None) -> dict:
         self.forwards.append(len(search))
-        if text_feat is None:
+        if not text_feat.any():
             colour = search.max(dim=1, keepdim=True).values
         else:
             colour = (search * text_feat[:, :, None, None]).sum(1, keepdim=True)

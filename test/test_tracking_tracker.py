@@ -18,6 +18,7 @@ from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.tracking.crops import sample_target
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig, TrackResult, TrackState
+from mambatrack_ros.types import GENERIC_PROMPT
 
 BOX = (140.0, 90.0, 36.0, 28.0)
 
@@ -85,6 +86,19 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
     assert tracker.state is TrackState.IDLE and tracker.prompt == "a grey car"
     with pytest.raises(RuntimeError):
         tracker.update(scene(120))
+
+
+def test_the_size_reference_is_the_start_box_shape_at_the_crop_scale(model):
+    """A fresh tiny head predicts its reference exactly, so the tracked box keeps the start box's size and
+    shape, whatever the crop's context factor (each crop's reference has its scale).
+    """
+    for factor in (4.0, 6.0):
+        tracker = make_tracker(model, score_threshold=0.0, search_factor=factor, lost_search_factor=factor)
+        tracker.initialize(scene(100), BOX)
+        for shift in (0, 3, 6):
+            result = tracker.update(scene(100, shift))
+            assert result.state is TrackState.TRACKING
+            assert result.box[2:] == pytest.approx(BOX[2:], rel=1e-4), factor
 
 
 def test_auto_device_prefers_cuda(model):
@@ -155,7 +169,7 @@ def test_prompt_is_encoded_once_per_change_and_the_template_is_kept(model, monke
     tracker = make_tracker(model)
     calls = count_calls(monkeypatch, model, "encode_prompt")
     tracker.initialize(scene(120), BOX)
-    assert calls[0] == 0  # no prompt, no language
+    assert calls[0] == 0
     tracker.set_prompt("red boat on the left")
     tracker.set_prompt("red boat on the left ")  # same text
     changed = tracker.update(scene(120, 3))
@@ -165,12 +179,24 @@ def test_prompt_is_encoded_once_per_change_and_the_template_is_kept(model, monke
     assert calls[0] == 1 and tracker.prompt == "red boat on the left"
     tracker.set_prompt("")
     tracker.update(scene(120, 3))
-    assert calls[0] == 1 and tracker.prompt == ""
+    tracker.update(scene(120, 3))
+    assert calls[0] == 2 and tracker.prompt == ""  # no prompt: the generic one, encoded once for this network
     # Same template, same prompt from the start: the same first answer as after the change.
     fresh = make_tracker(model)
     fresh.initialize(scene(120), BOX, prompt="red boat on the left")
     again = fresh.update(scene(120, 3))
     assert (again.box, again.score) == (changed.box, changed.score)
+
+
+def test_an_empty_prompt_tracks_as_the_generic_prompt_training_uses(model):
+    """Training gives every target without a description GENERIC_PROMPT; the network never ran without one."""
+    answers = []
+    for prompt in ("", GENERIC_PROMPT):
+        tracker = make_tracker(model)
+        tracker.initialize(scene(120), BOX, prompt=prompt)
+        result = tracker.update(scene(120, 3))
+        answers.append((result.box, result.score))
+    assert answers[0] == answers[1]
 
 
 def test_prompt_changes_the_answer(model):

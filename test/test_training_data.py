@@ -23,7 +23,8 @@ from mambatrack_ros.training.enhancer_stage import (
     image_scores,
 )
 from mambatrack_ros.training.image_metrics import gamma_correct, psnr, ssim
-from mambatrack_ros.training.sources import GENERIC_PROMPT, PatchSource, pick_prompt
+from mambatrack_ros.training.sources import PatchSource, pick_prompt
+from mambatrack_ros.types import GENERIC_PROMPT
 
 
 def _img(path: Path, value: int = 120, size: tuple[int, int] = (64, 48)) -> Path:

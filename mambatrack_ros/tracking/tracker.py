@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mambatrack_ros.model.head import size_reference
 from mambatrack_ros.model.onnx_parts import use_onnxruntime
 from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
@@ -26,7 +27,7 @@ from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig
 from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
-from mambatrack_ros.types import Box, EnhanceMode
+from mambatrack_ros.types import GENERIC_PROMPT, Box, EnhanceMode
 
 __all__ = ["TrackerConfig", "TrackResult", "TrackState", "Tracker", "resolve_device", "validate_frame"]
 
@@ -97,7 +98,8 @@ class Tracker:
         self._scan: RedetectScan | None = None
         self._windows: dict[int, torch.Tensor] = {}
         self._prompt = ""
-        self._text_feat: torch.Tensor | None = None
+        self._text_feat: torch.Tensor | None = None  # None: the prompt is empty
+        self._generic_feat: torch.Tensor | None = None  # GENERIC_PROMPT's, encoded on first use per network
         self._template_crop: np.ndarray | None = None
         self._templates: dict[bool, torch.Tensor] = {}  # its stem features, keyed by "enhanced"
         self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
@@ -244,7 +246,7 @@ class Tracker:
                 return
             with torch.inference_mode():
                 self._windows = {}
-                self._text_feat = self._encode(self._prompt)
+                self._text_feat, self._generic_feat = self._encode(self._prompt), None
                 self._templates = {}  # the features follow on demand, from the kept crop
 
     # --- internals ----------------------------------------------------------------------------------------
@@ -273,10 +275,20 @@ class Tracker:
         self._prompt = prompt
 
     def _encode(self, prompt: str) -> torch.Tensor | None:
-        """The language feature H_t for ``prompt``; None (no language branch) for an empty prompt."""
+        """The language feature H_t for ``prompt``; None for an empty prompt (``_language`` stands in for it)."""
         if not prompt:
             return None
         return self._model.encode_prompt(prompt, self._device)
+
+    def _language(self) -> torch.Tensor:
+        """The prompt's feature, or for an empty prompt GENERIC_PROMPT's, which training gives a target with no
+        description: the network's language-free path is never trained, and a checkpoint may track badly on it.
+        """
+        if self._text_feat is not None:
+            return self._text_feat
+        if self._generic_feat is None:
+            self._generic_feat = self._model.encode_prompt(GENERIC_PROMPT, self._device)
+        return self._generic_feat
 
     def _template(self, enhanced: bool) -> torch.Tensor:
         """The template's stem features in the same domain as the search crop: enhanced search, enhanced
@@ -321,8 +333,8 @@ class Tracker:
         template = torch.cat([self._template(flag) for flag in enhanced])
         self._sync()
         t2 = time.perf_counter()
-        text = None if self._text_feat is None else self._text_feat.expand(len(sources), -1)
-        out = self._model.track(template, search, text)
+        text = self._language().expand(len(sources), -1)
+        out = self._model.track(template, search, text, self._size_reference(len(sources), factor))
         self._sync()
         t3 = time.perf_counter()
         results = []
@@ -338,6 +350,12 @@ class Tracker:
             results.append((clip_box(predicted, height, width, cfg.min_box_size), score))
         timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3}
         return _Searched(results, enhanced, brightness, crops, search, timings)
+
+    def _size_reference(self, count: int, factor: float) -> torch.Tensor:
+        """The head's reference size (its ``size_prior``): the start box's shape at the crops' scale."""
+        assert self._start_box is not None
+        aspect = torch.full((count,), self._start_box[2] / self._start_box[3], device=self._device)
+        return size_reference(aspect, factor)
 
     def _scan_for(self, frame: np.ndarray) -> RedetectScan:
         """The scan of this loss, laid out on its first frame from the frame and the last confident box (its

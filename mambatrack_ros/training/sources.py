@@ -16,9 +16,7 @@ import cv2
 import numpy as np
 
 from mambatrack_ros.datasets.sequences import Sequence
-from mambatrack_ros.types import Box
-
-GENERIC_PROMPT = "the target"
+from mambatrack_ros.types import GENERIC_PROMPT, Box
 
 
 @dataclass(frozen=True)
