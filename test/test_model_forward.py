@@ -3,9 +3,7 @@ import pytest
 import torch
 
 from mambatrack_ros.model import build_model, generate_heatmap, get_preset, tracking_loss
-from mambatrack_ros.model.checkpoint import load_matching, save_checkpoint
 from mambatrack_ros.model.cmm import CrossModalMamba
-from mambatrack_ros.model.head import size_reference
 
 
 @pytest.fixture(scope="module")
@@ -65,42 +63,6 @@ def test_cal_bbox_decodes_the_peak(model):
     offset[0, :, 2, 3] = torch.tensor([0.5, 0.25])
     box = model.head.cal_bbox(score, size, offset)
     torch.testing.assert_close(box, torch.tensor([[(3 + 0.5) / s, (2 + 0.25) / s, 0.3, 0.2]]))
-
-
-def test_size_reference_keeps_the_area_of_the_box_the_crop_was_cut_around():
-    ref = size_reference(torch.tensor([4.0, 1.0, 0.25]), 4.0)
-    torch.testing.assert_close(ref, torch.tensor([[0.5, 0.125], [0.25, 0.25], [0.125, 0.5]]))
-
-
-def test_a_fresh_size_prior_head_predicts_the_reference_and_learns_from_it(model):
-    """The tiny preset's head starts at the template's shape (size_prior: template), not at a data-set shape."""
-    assert model.config.size_prior == "template"
-    model.eval()
-    template, search = torch.rand(2, 3, 32, 32), torch.rand(2, 3, 64, 64)
-    ref = size_reference(torch.tensor([3.0, 0.5]), 4.0)
-    with torch.no_grad():
-        out = model(template, search, None, ref)
-        square = model(template, search)
-    torch.testing.assert_close(out["size_map"], ref[:, :, None, None].expand(-1, -1, 4, 4))
-    torch.testing.assert_close(out["pred_boxes"][:, 2:], ref)
-    torch.testing.assert_close(square["pred_boxes"][:, 2:], torch.full((2, 2), 0.25))  # no reference: a square
-    model.train()
-    out = model(template, search, None, ref)
-    out["pred_boxes"][:, 2:].sum().backward()
-    assert model.head.size[-1].weight.grad.abs().sum() > 0  # the log change from the reference is trained
-
-
-def test_a_warm_start_from_an_absolute_size_head_restarts_the_size_output(model, tmp_path):
-    torch.manual_seed(2)
-    absolute = build_model(model.config.replace(size_prior="none"))
-    path = tmp_path / "absolute.pt"
-    save_checkpoint(path, absolute)
-    prior = build_model(model.config)
-    load_matching(prior, path)
-    assert torch.equal(prior.head.size[0][0].weight, absolute.head.size[0][0].weight)  # the tower's body is kept
-    assert torch.equal(prior.head.ctr[-1].weight, absolute.head.ctr[-1].weight)
-    assert not prior.head.size[-1].weight.any() and not prior.head.size[-1].bias.any()
-    assert absolute.head.size[-1].weight.any()
 
 
 def test_heatmap_peaks_at_the_box_centre():

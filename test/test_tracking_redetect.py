@@ -103,8 +103,7 @@ class ColourSpotNet(torch.nn.Module):
     def template_features(self, template: torch.Tensor) -> torch.Tensor:
         return template
 
-    def track(self, template_feat: torch.Tensor, search: torch.Tensor, text_feat: torch.Tensor | None = None,
-              size_ref: torch.Tensor | None = None) -> dict:
+    def track(self, template_feat: torch.Tensor, search: torch.Tensor, text_feat: torch.Tensor | None = None) -> dict:
         self.forwards.append(len(search))
         if not text_feat.any():
             colour = search.max(dim=1, keepdim=True).values

@@ -88,19 +88,6 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
         tracker.update(scene(120))
 
 
-def test_the_size_reference_is_the_start_box_shape_at_the_crop_scale(model):
-    """A fresh tiny head predicts its reference exactly, so the tracked box keeps the start box's size and
-    shape, whatever the crop's context factor (each crop's reference has its scale).
-    """
-    for factor in (4.0, 6.0):
-        tracker = make_tracker(model, score_threshold=0.0, search_factor=factor, lost_search_factor=factor)
-        tracker.initialize(scene(100), BOX)
-        for shift in (0, 3, 6):
-            result = tracker.update(scene(100, shift))
-            assert result.state is TrackState.TRACKING
-            assert result.box[2:] == pytest.approx(BOX[2:], rel=1e-4), factor
-
-
 def test_auto_device_prefers_cuda(model):
     tracker = Tracker(TrackerConfig(device="auto"), model=model)
     assert tracker.device == ("cuda" if torch.cuda.is_available() else "cpu")

@@ -91,17 +91,6 @@ def test_aspect_jitter_stretches_the_target_and_its_box_alike():
     assert log_spread.std() > 0.2 and abs(log_spread.mean()) < 0.25, "the stretch must vary the shape both ways"
 
 
-def test_the_size_reference_carries_the_template_shape_at_the_search_scale():
-    source = ClipSource("box", [moving_box_clip()], max_gap=4)
-    stretched = PairDataset([(source, 1.0)], PairConfig(dark_prob=0.0, aspect_jitter=0.4), length=20, seed=2)
-    for i in range(20):
-        item = stretched[i]
-        ref_w, ref_h = item["size_ref"].tolist()
-        assert ref_w * ref_h == pytest.approx(1 / 16)  # the crop is 4x the side of the box it was cut around
-        # the template and search frames were stretched alike, and the box keeps its shape from frame to frame
-        assert ref_w / ref_h == pytest.approx(float(item["box"][2] / item["box"][3]), rel=0.05), f"item {i}"
-
-
 def test_search_jitter_follows_ostrack_ranges():
     rng = np.random.default_rng(0)
     boxes = np.array([jitter_box((100, 100, 40, 40), rng, 0.25, 3.0) for _ in range(2000)])

@@ -5,7 +5,8 @@ Specs (``parse_tracker_spec``):
 * ``mambatrack[:CHECKPOINT][,OPTION=VALUE...][,language=on|off][,name=LABEL]`` — ours; CHECKPOINT is a
   preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path; OPTION is any tracker option of
   ``tracking/options.py`` but the checkpoint (``device=cpu``, ``score_threshold=0.2``; ``enhance=`` is
-  short for ``enhance_mode=``); ``language=off`` ignores the sequences' prompts (the no-language ablation).
+  short for ``enhance_mode=``); ``language=off`` ignores the sequences' prompts (the no-description ablation:
+  the tracker then uses the generic prompt, ``types.GENERIC_PROMPT``).
 * ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack v2 ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
 * ``nano3[:DIR]`` — NanoTrack v3 (``nanotrack3.NanoTrack3``, onnxruntime) with the ONNX pair and

@@ -104,23 +104,15 @@ def _renamed(payload: dict[str, Any]) -> dict[str, Any]:
 def load_matching(model: MambaTrack, name_or_path: str | Path) -> list[str]:
     """Warm start: copy every tensor of the checkpoint whose name and shape match ``model``.
 
-    For a model whose preset changed (a new stem, a wider head): the parts that still fit are kept. A file
-    whose head has another ``size_prior`` gives the size tower's body, but its output layer restarts at the
-    reference (``CenterPredictor.restart_size``): there the same numbers meant other sizes.
+    For a model whose preset changed (a new stem, a wider head): the parts that still fit are kept.
     Returns the model's keys that were not filled (logged with the file's keys left unused).
     """
     path = resolve_checkpoint(name_or_path)
-    payload = read_checkpoint(path)
-    state = _renamed(payload)
+    state = _renamed(read_checkpoint(path))
     own = model.state_dict()
     fits = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
     unfilled = sorted(set(own) - set(fits))
     load_into(model, fits, path, f"fitting tensors into the {model.config.preset} model", allow_missing=unfilled)
-    if payload["config"].get("size_prior", "none") != model.config.size_prior:
-        model.head.restart_size()
-        log.info("warm start from %s: its size head has size_prior %r, this model %r; the size output layer "
-                 "restarts at the reference", path, payload["config"].get("size_prior", "none"),
-                 model.config.size_prior)
     unused = sorted(set(state) - set(fits))
     log.info("warm start from %s: %d tensors copied; %d of the model not in the file (e.g. %s); %d of the file "
              "not used (e.g. %s)", path, len(fits), len(unfilled), unfilled[:3], len(unused), unused[:3])

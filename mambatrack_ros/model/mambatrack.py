@@ -88,19 +88,16 @@ class MambaTrack(nn.Module):
         _check_crop("template", template, self.config.template_size)
         return self.backbone.stem(template)
 
-    def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None,
-                size_ref: Optional[Tensor] = None) -> dict[str, Tensor]:
+    def forward(self, template: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
         """Crops in, maps out: template (B, 3, 128, 128), search (B, 3, 256, 256) RGB in [0, 1] (the stem
-        normalises them); text_feat (B, C) or None; size_ref (B, 2) the reference box of the head's
-        ``size_prior`` (``head.size_reference``), ignored without one.
+        normalises them); text_feat (B, C) or None.
 
         Returns score_map (B, 1, S, S) after sigmoid, size_map and offset_map (B, 2, S, S), and
         pred_boxes (B, 4) = (cx, cy, w, h) normalised to the search crop.
         """
-        return self.track(self.template_features(template), search, text_feat, size_ref)
+        return self.track(self.template_features(template), search, text_feat)
 
-    def track(self, template_feat: Tensor, search: Tensor, text_feat: Optional[Tensor] = None,
-              size_ref: Optional[Tensor] = None) -> dict[str, Tensor]:
+    def track(self, template_feat: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
         """``forward`` with the template's stem features (``template_features``) given instead of its crop."""
         cfg = self.config
         _check_crop("search", search, cfg.search_size)
@@ -109,7 +106,7 @@ class MambaTrack(nn.Module):
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
-        score, size, offset = self.head(feat, size_ref)
+        score, size, offset = self.head(feat)
         return {"score_map": score, "size_map": size, "offset_map": offset,
                 "pred_boxes": self.head.cal_bbox(score, size, offset)}
 

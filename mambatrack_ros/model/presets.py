@@ -10,7 +10,6 @@ from typing import Any
 
 STEMS = ("patch", "nanotrack_v3")
 MATCHES = ("none", "pixelwise", "ban", "pixelwise+ban")
-SIZE_PRIORS = ("none", "template")
 
 
 @dataclass(frozen=True)
@@ -46,11 +45,8 @@ class ModelConfig:
     # cross-modal mamba
     cmm_expand: int = 2
     cmm_d_state: int = 16
-    # center head (OSTrack: 256 channels). size_prior "none": the size map is a sigmoid of the size tower
-    # (OSTrack); "template": it is the template's box shape at the search crop's scale times exp(tower), so a
-    # target of a shape the training data lacked starts from its own shape, not from the data's (head.py)
+    # center head (OSTrack: 256 channels)
     head_channels: int = 256
-    size_prior: str = "none"
     # low-light enhancer (Retinexformer/RetinexMamba: n_feat 40, num_blocks [1, 2, 2], d_state 16 doubling)
     mlle_n_feat: int = 40
     mlle_num_blocks: tuple[int, int, int] = (1, 2, 2)
@@ -88,8 +84,6 @@ class ModelConfig:
         if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
             raise ValueError(f"ModelConfig.mlle_scale={self.mlle_scale!r} must be an integer >= 1 "
                              "(1: full resolution)")
-        if self.size_prior not in SIZE_PRIORS:
-            raise ValueError(f"ModelConfig.size_prior={self.size_prior!r}: use one of {', '.join(SIZE_PRIORS)}")
         if self.tokenizer not in ("gpt-neox-20b", "byte"):
             raise ValueError(f"ModelConfig.tokenizer={self.tokenizer!r}: use 'gpt-neox-20b' or 'byte'")
 
@@ -159,7 +153,6 @@ TINY = ModelConfig(
     tokenizer="byte",
     cmm_d_state=8,
     head_channels=64,
-    size_prior="template",
     mlle_n_feat=4,
     mlle_num_blocks=(0, 0, 1),
     mlle_d_state=4,

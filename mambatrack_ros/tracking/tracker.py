@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from mambatrack_ros.model.head import size_reference
 from mambatrack_ros.model.onnx_parts import use_onnxruntime
 from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
@@ -334,7 +333,7 @@ class Tracker:
         self._sync()
         t2 = time.perf_counter()
         text = self._language().expand(len(sources), -1)
-        out = self._model.track(template, search, text, self._size_reference(len(sources), factor))
+        out = self._model.track(template, search, text)
         self._sync()
         t3 = time.perf_counter()
         results = []
@@ -350,12 +349,6 @@ class Tracker:
             results.append((clip_box(predicted, height, width, cfg.min_box_size), score))
         timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3}
         return _Searched(results, enhanced, brightness, crops, search, timings)
-
-    def _size_reference(self, count: int, factor: float) -> torch.Tensor:
-        """The head's reference size (its ``size_prior``): the start box's shape at the crops' scale."""
-        assert self._start_box is not None
-        aspect = torch.full((count,), self._start_box[2] / self._start_box[3], device=self._device)
-        return size_reference(aspect, factor)
 
     def _scan_for(self, frame: np.ndarray) -> RedetectScan:
         """The scan of this loss, laid out on its first frame from the frame and the last confident box (its

@@ -13,7 +13,6 @@ import torch
 from torch.utils.data import Dataset
 
 from mambatrack_ros.datasets.darken import DarkenConfig, apply_params, sample_params
-from mambatrack_ros.model.head import size_reference
 from mambatrack_ros.tracking.crops import box_to_crop, sample_target
 from mambatrack_ros.tracking.gating import crop_brightness
 from mambatrack_ros.training.sources import RawPair, Source
@@ -66,10 +65,9 @@ def stretch_pair(pair: RawPair, aspect: float) -> RawPair:
 
 
 def crop_pair(pair: RawPair, cfg: PairConfig, rng: np.random.Generator
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """Template crop, search crop (uint8 RGB), the search-crop GT box (normalised xywh), the search
-    crop's padding mask (the tracker's enhancer gating ignores padding) and the head's reference size (the
-    template box's shape at the search crop's scale, as the tracker gives it).
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Template crop, search crop (uint8 RGB), the search-crop GT box (normalised xywh) and the search
+    crop's padding mask (the tracker's enhancer gating ignores padding).
 
     None when the jitter pushed the target out of the search crop (OSTrack resamples those).
     """
@@ -82,8 +80,7 @@ def crop_pair(pair: RawPair, cfg: PairConfig, rng: np.random.Generator
     cx, cy = gt[0] + gt[2] / 2, gt[1] + gt[3] / 2
     if not (0.0 < cx < 1.0 and 0.0 < cy < 1.0) or gt[2] <= 0 or gt[3] <= 0:
         return None
-    aspect = torch.tensor([pair.template_box[2] / pair.template_box[3]])
-    return template, search, gt, pad, size_reference(aspect, cfg.search_factor)[0].numpy()
+    return template, search, gt, pad
 
 
 def night_look(crops: list[np.ndarray], rng: np.random.Generator, cfg: DarkenConfig) -> list[np.ndarray]:
@@ -131,7 +128,7 @@ class PairDataset(Dataset):
         else:
             raise RuntimeError(f"PairDataset: 20 draws in a row gave no usable pair (last source "
                                f"{self.sources[src].name!r}); check its boxes")
-        template, search, gt, pad, size_ref = cropped
+        template, search, gt, pad = cropped
         day_crops = (template, search)
         night = not pair.daylight
         if pair.daylight and rng.random() < self.cfg.dark_prob:
@@ -141,8 +138,7 @@ class PairDataset(Dataset):
             template, search = (np.repeat(c.mean(axis=2, keepdims=True), 3, axis=2).astype(np.uint8)
                                 for c in (template, search))
         item = {"template": to_tensor(template), "search": to_tensor(search),
-                "box": torch.from_numpy(gt.astype(np.float32)),
-                "size_ref": torch.from_numpy(size_ref), "prompt": pair.prompt, "source": src, "night": night,
+                "box": torch.from_numpy(gt.astype(np.float32)), "prompt": pair.prompt, "source": src, "night": night,
                 "brightness": crop_brightness(search, pad)}
         if self.keep_day:
             item.update(template_day=torch.from_numpy(np.ascontiguousarray(day_crops[0])),

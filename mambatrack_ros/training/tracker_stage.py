@@ -77,7 +77,7 @@ class TrackerObjective(nn.Module):
             template, search = self.maybe_enhance(template, pick), self.maybe_enhance(search, pick)
         text = self.text_features(list(batch["prompt"]), device)
         self._stem_out.clear()
-        out = self.model(template, search, text, batch["size_ref"].to(device))
+        out = self.model(template, search, text)
         box = batch["box"].to(device)
         cfg = self.model.config
         heatmap = generate_heatmap(box, cfg.search_size, cfg.stride)
