@@ -6,7 +6,8 @@
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
 flight's prompt, once per ``--windows`` budget (0 = re-detection off). ``--ablate-language`` adds each
-budget without the prompt (template only). Reported per configuration, over all flights:
+budget without the flight's prompt (the generic prompt instead: no description). Reported per configuration,
+over all flights:
 
 * AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
 * frames to recovery: per reappearance (the first visible frame after the target was out of view, or
@@ -126,7 +127,7 @@ def main() -> int:
     parser.add_argument("--windows", type=int, nargs="+", default=[0, 2], help="redetect_windows budgets")
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
-    parser.add_argument("--ablate-language", action="store_true", help="also each budget without the prompt")
+    parser.add_argument("--ablate-language", action="store_true", help="also each budget with the generic prompt")
     parser.add_argument("--no-out-of-view", action="store_true", help="flights without the look-away")
     parser.add_argument("--checkpoint", default="tiny")
     add_threads_argument(parser)

@@ -359,7 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="output bag storage")
     p.add_argument("--image-topic", help="Image or CompressedImage topic (default: found in the bag)")
     p.add_argument("--prompt-topic", help=f"std_msgs/String prompt topic (default: {T.PROMPT} if present)")
-    p.add_argument("--prompt", help="prompt text; replaces the bag's prompt topic ('' = no description: the generic prompt training uses)")
+    p.add_argument("--prompt", help="prompt text; replaces the bag's prompt topic ('' = no description: the "
+                   "generic prompt training uses)")
     p.add_argument("--roi-topic", help=f"RegionOfInterest topic (default: {T.ROI} if present)")
     p.add_argument("--roi", type=parse_box, help="initial box x,y,w,h on the first frame; replaces the ROI topic")
     p.add_argument("--groundtruth-topic", help=f"Detection2D ground truth (default: {T.GROUNDTRUTH} if present)")
