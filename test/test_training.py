@@ -16,13 +16,17 @@ import numpy as np
 import pytest
 import torch
 
+from mambatrack_ros.datasets.darken import SequenceDarkener
+from mambatrack_ros.evaluation.runner import sequence_seed
 from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, param_groups, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
 from mambatrack_ros.training.sources import Clip, ClipSource
 from mambatrack_ros.training.tracker_stage import TrackerObjective
+from mambatrack_ros.training.validation import load_val_clips, validate_sets
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = dict(embed_dim=96, depth=1, d_state=4, lm_d_model=32, lm_layers=1, lm_d_state=4, cmm_d_state=4,
@@ -193,6 +197,19 @@ def _write_sequence(folder: Path, clip: Clip) -> Path:
     return folder
 
 
+def test_validation_scores_each_set_and_darkens_as_the_evaluation_does(tmp_path):
+    _write_sequence(tmp_path / "val" / "box", moving_box_clip())
+    plain, dark = load_val_clips(tmp_path / "val"), load_val_clips(tmp_path / "val", darken_seed=0)
+    darkener = SequenceDarkener(sequence_seed(0, "box"))  # what mambatrack-eval --protocol darkened applies
+    for i in (0, 5):
+        assert np.array_equal(dark[0].frame(i), darkener(plain[0].frame(i), i))
+    assert dark[0].frame(2).mean() < 0.7 * plain[0].frame(2).mean() and not dark[0].daylight
+    scores = validate_sets(small_model(), {"plain": plain, "dark": dark}, max_frames=4,
+                           config=TrackerConfig(device="cpu", enhance_mode="never"))
+    assert scores["auc"] == pytest.approx((scores["auc/plain"] + scores["auc/dark"]) / 2)
+    assert {"precision/plain", "norm_precision/dark"} <= set(scores)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -205,12 +222,14 @@ def test_two_process_ddp_smoke_on_cpu_gloo(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), "-m", "mambatrack_ros.training.cli", "tracker", "--out", str(out),
-           "--steps", "2", "--batch-size", "2", "--log-every", "1", "--threads", "1", "--data", f"seq={seq}"]
+           "--steps", "2", "--batch-size", "2", "--log-every", "1", "--threads", "1", "--data", f"seq={seq}",
+           "--val", str(seq), "--val-dark", str(seq), "--val-frames", "3"]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "world 2" in proc.stdout + proc.stderr
     state = read_checkpoint(out / "last.pt")["training"]
     assert state["step"] == 2 and state["config"]["batch_size"] == 2
+    assert {"auc", "auc/seq", "auc/seq-dark"} <= set(state["history"]["val"][-1])  # one score per set, and their mean
 
 
 def test_sigterm_saves_at_a_step_boundary_and_resumes(tmp_path):

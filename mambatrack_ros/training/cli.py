@@ -96,8 +96,10 @@ def parser() -> argparse.ArgumentParser:
                      help="the stem's lr factor once it trains")
     trk.add_argument("--val", action="append", default=[], metavar="PATH",
                      help="sequences to score OPE AUC on during training (synthetic cache or sequence folders)")
+    trk.add_argument("--val-dark", action="append", default=[], metavar="PATH",
+                     help="sequences to score as well darkened, as mambatrack-eval --protocol darkened (seed 0)")
     trk.add_argument("--val-frames", type=int, default=0, help="score only the first N frames (0: all)")
-    trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences (0: all)")
+    trk.add_argument("--val-seqs", type=int, default=0, help="score only the first N sequences of each set (0: all)")
     trk.add_argument("--val-enhance", default="never", choices=ENHANCE_MODES,
                      help="the tracker's enhance_mode during validation")
     sheet = sub.add_parser("sheet", help="enhancer contact sheet on unpaired low-light photos")
@@ -195,14 +197,16 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
 
 
 def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
-    from mambatrack_ros.training.validation import load_val_clips, validate_tracker
+    from mambatrack_ros.training.validation import load_val_clips, validate_sets
 
     specs = [data_spec.parse_spec(s, data_spec.TRACKER_KINDS) for s in cfg.data]
     if not specs:
         raise SystemExit("mambatrack-train tracker: give at least one --data KIND[=PATH][:WEIGHT]")
     sources = [(data_spec.build_tracker_source(s, load_cache), s.weight) for s in specs]
-    val_clips = [c for path in args.val for c in load_val_clips(path)]
-    val_clips = val_clips[:args.val_seqs] if args.val_seqs else val_clips
+    named = [(Path(p).name, p, None) for p in args.val] + [(f"{Path(p).name}-dark", p, 0) for p in args.val_dark]
+    if len({name for name, _, _ in named}) < len(named):
+        raise SystemExit(f"mambatrack-train tracker: two validation sets share a folder name: {named}")
+    val_sets = {name: load_val_clips(p, darken_seed=seed)[:args.val_seqs or None] for name, p, seed in named}
     val_cfg = TrackerConfig(enhance_mode=args.val_enhance)
     pair_cfg = PairConfig(dark_prob=cfg.dark_prob, aspect_jitter=cfg.aspect_jitter)
 
@@ -210,7 +214,7 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
         model = _initial_model(cfg, resumed, d.device)
         model.requires_grad_(True)
         freeze_for_stage2(model)
-        validate = (lambda m: validate_tracker(m, val_clips, args.val_frames, val_cfg)) if val_clips else None
+        validate = (lambda m: validate_sets(m, val_sets, args.val_frames, val_cfg)) if val_sets else None
         distill = StemDistillation(cfg.distill, model.config.embed_dim).to(d.device) if cfg.distill else None
         objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight)
         freeze = cfg.stem_freeze_steps > 0
