@@ -97,8 +97,7 @@ class Tracker:
         self._scan: RedetectScan | None = None
         self._windows: dict[int, torch.Tensor] = {}
         self._prompt = ""
-        self._text_feat: torch.Tensor | None = None  # None: the prompt is empty
-        self._generic_feat: torch.Tensor | None = None  # GENERIC_PROMPT's, encoded on first use per network
+        self._text_feat: torch.Tensor | None = None  # the prompt's feature; None until the first search needs it
         self._template_crop: np.ndarray | None = None
         self._templates: dict[bool, torch.Tensor] = {}  # its stem features, keyed by "enhanced"
         self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
@@ -245,7 +244,7 @@ class Tracker:
                 return
             with torch.inference_mode():
                 self._windows = {}
-                self._text_feat, self._generic_feat = self._encode(self._prompt), None
+                self._text_feat = self._encode(self._prompt)
                 self._templates = {}  # the features follow on demand, from the kept crop
 
     # --- internals ----------------------------------------------------------------------------------------
@@ -273,21 +272,12 @@ class Tracker:
         self._text_feat = self._encode(prompt)
         self._prompt = prompt
 
-    def _encode(self, prompt: str) -> torch.Tensor | None:
-        """The language feature H_t for ``prompt``; None for an empty prompt (``_language`` stands in for it)."""
-        if not prompt:
-            return None
-        return self._model.encode_prompt(prompt, self._device)
-
-    def _language(self) -> torch.Tensor:
-        """The prompt's feature, or for an empty prompt GENERIC_PROMPT's, which training gives a target with no
-        description: the network's language-free path is never trained, and a checkpoint may track badly on it.
+    def _encode(self, prompt: str) -> torch.Tensor:
+        """The language feature H_t for ``prompt``; an empty prompt encodes GENERIC_PROMPT, which training gives a
+        target with no description: the network's language-free path is never trained, and a checkpoint may
+        track badly on it.
         """
-        if self._text_feat is not None:
-            return self._text_feat
-        if self._generic_feat is None:
-            self._generic_feat = self._model.encode_prompt(GENERIC_PROMPT, self._device)
-        return self._generic_feat
+        return self._model.encode_prompt(prompt or GENERIC_PROMPT, self._device)
 
     def _template(self, enhanced: bool) -> torch.Tensor:
         """The template's stem features in the same domain as the search crop: enhanced search, enhanced
@@ -332,7 +322,9 @@ class Tracker:
         template = torch.cat([self._template(flag) for flag in enhanced])
         self._sync()
         t2 = time.perf_counter()
-        text = self._language().expand(len(sources), -1)
+        if self._text_feat is None:  # no prompt was ever set: the generic one, once
+            self._text_feat = self._encode(self._prompt)
+        text = self._text_feat.expand(len(sources), -1)
         out = self._model.track(template, search, text)
         self._sync()
         t3 = time.perf_counter()
