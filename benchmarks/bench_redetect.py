@@ -1,13 +1,14 @@
 """Global re-detection on generated night flights: AUC, frames to recovery, false recoveries, live rate.
 
     .venv/bin/python benchmarks/bench_redetect.py [--seeds 910000:910008] [--frames 200] [--fps 10] \
-        [--windows 0 2] [--ablate-language] [--no-out-of-view] [--threads N]
+        [--windows 0 2] [--intervals 1 4] [--ablate-language] [--no-out-of-view] [--threads N]
 
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
-flight's prompt, once per ``--windows`` budget (0 = re-detection off). ``--ablate-language`` adds each
-budget without the flight's prompt (the generic prompt instead: no description). Reported per configuration,
-over all flights:
+flight's prompt, once per ``--windows`` budget (0 = re-detection off), each budget above 0 once per
+``--intervals`` value (``redetect_interval``: after a full sweep, windows only on every N-th lost frame).
+``--ablate-language`` adds each budget without the flight's prompt (the generic prompt instead: no
+description). Reported per configuration, over all flights:
 
 * AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
 * frames to recovery: per reappearance (the first visible frame after the target was out of view, or
@@ -119,12 +120,20 @@ def row(label: str, tally: Tally, baseline: Tally | None) -> str:
             f"{c['elsewhere']} | {ms['tracking']} | {ms['redetecting']} |")
 
 
+def label(windows: int, interval: int, suffix: str) -> str:
+    if not windows:
+        return "off" + suffix
+    return f"redetect {windows}" + ("" if interval == 1 else f" every {interval}") + suffix
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", default="910000:910008", help="FIRST:END (end excluded)")
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--fps", type=float, default=10.0)
     parser.add_argument("--windows", type=int, nargs="+", default=[0, 2], help="redetect_windows budgets")
+    parser.add_argument("--intervals", type=int, nargs="+", default=[TrackerConfig.redetect_interval],
+                        help="redetect_interval values, each with every budget above 0")
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
     parser.add_argument("--ablate-language", action="store_true", help="also each budget with the generic prompt")
@@ -137,20 +146,21 @@ def main() -> int:
     seeds = range(int(first), int(end) if end else int(first) + 1)
     flight = NightFlightConfig(num_frames=args.frames, fps=args.fps, target="vehicle", num_distractors=3,
                                out_of_view=not args.no_out_of_view)
-    configs = [(f"redetect {n}" if n else "off", n, True) for n in args.windows]
+    budgets = [(n, k) for n in args.windows for k in (args.intervals if n else [1])]
+    configs = [(label(n, k, ""), n, k, True) for n, k in budgets]
     if args.ablate_language:
-        configs += [(f"redetect {n}, no prompt" if n else "off, no prompt", n, False) for n in args.windows]
+        configs += [(label(n, k, ", no prompt"), n, k, False) for n, k in budgets]
     model = load_checkpoint(args.checkpoint)
-    trackers = {label: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
-                                             redetect_threshold=args.threshold,
-                                             redetect_confirm_frames=args.confirm), model=model)
-                for label, n, _ in configs}
-    tallies = {label: Tally() for label, _, _ in configs}
+    trackers = {name: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
+                                            redetect_interval=k, redetect_threshold=args.threshold,
+                                            redetect_confirm_frames=args.confirm), model=model)
+                for name, n, k, _ in configs}
+    tallies = {name: Tally() for name, _, _, _ in configs}
     for seed in seeds:
         scene = NightFlightScene(flight, seed)
         frames = [scene.render(i) for i in range(len(scene))]
-        for label, _, language in configs:
-            track_flight(trackers[label], scene, frames, scene.prompt if language else "", tallies[label])
+        for name, _, _, language in configs:
+            track_flight(trackers[name], scene, frames, scene.prompt if language else "", tallies[name])
         print(f"{scene.name}: " + ", ".join(f"{k} {t.aucs[-1]:.3f}" for k, t in tallies.items()),
               file=sys.stderr, flush=True)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
@@ -161,9 +171,9 @@ def main() -> int:
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "
           "ms redetecting |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for label, n, language in configs:  # each against re-detection off with the same prompt use
+    for name, n, _, language in configs:  # each against re-detection off with the same prompt use
         baseline = tallies.get("off" if language else "off, no prompt")
-        print(row(label, tallies[label], None if n == 0 else baseline))
+        print(row(name, tallies[name], None if n == 0 else baseline))
     return 0
 
 

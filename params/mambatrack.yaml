@@ -25,6 +25,7 @@ mambatrack:
     # While lost, search the whole frame: windows per frame (0 = off); a candidate needs redetect_threshold
     # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames
     redetect_windows: 2         # >= 0, windows per frame while lost; 0 = off
+    redetect_interval: 1        # >= 1, after a full sweep, windows only on every N-th lost frame
     redetect_threshold: 0.5     # [0, 1], the score a window needs to become a candidate
     redetect_confirm_frames: 1  # >= 1, frames a candidate must score again
     # Inputs

@@ -170,6 +170,7 @@ def test_redetect_spec_sets_the_tracker_options_and_names_the_run(tmp_path: Path
     config = MambaTrackRunner(spec)._tracker.config
     assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
     assert fingerprint(parse_tracker_spec("mambatrack:tiny"))["redetect"] == "2:0.5:1", "the defaults, recorded"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_interval=4"))["redetect"] == "2:0.5:1:4"
     with pytest.raises(ValueError, match="redetect_windows must be an integer"):
         parse_tracker_spec("mambatrack,redetect_windows=two")
     with pytest.raises(ValueError, match="redetect_threshold must be a number in"):

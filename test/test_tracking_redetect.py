@@ -63,6 +63,34 @@ def test_scan_goes_round_robin_nearest_first_and_covers_the_frame():
     assert side == scan.side and (x + side / 2, y + side / 2) == (again[0][0] + 12.0, again[0][1] + 12.0)
 
 
+def test_after_a_full_sweep_windows_come_every_interval_frames():
+    scan = RedetectScan(H, W, (40.0, 300.0, 24.0, 24.0), 6.0, 3, interval=4)
+    sweep = math.ceil(len(scan) / 3)
+    counts = [len(scan.next_sources()) for _ in range(sweep + 12)]
+    assert counts[:sweep] == [3] * sweep, "the first sweep searches windows on every frame"
+    assert counts[sweep:] == [0, 0, 0, 3] * 3
+    assert scan.coverage == 0.0, "frames without windows search nothing new"
+    every = RedetectScan(H, W, (40.0, 300.0, 24.0, 24.0), 6.0, 3)
+    assert all(len(every.next_sources()) == 3 for _ in range(sweep + 12)), "interval 1: every frame"
+    with pytest.raises(ValueError, match="interval"):
+        RedetectScan(H, W, (0.0, 0.0, 10.0, 10.0), 6.0, 2, interval=0)
+
+
+def test_a_long_loss_costs_one_crop_between_window_frames():
+    """After the first sweep the lost search runs alone on interval - 1 frames out of interval."""
+    net = ColourSpotNet()
+    tracker = spot_tracker(net, redetect_windows=3, redetect_interval=3)
+    lose(tracker)
+    sweep = math.ceil(len(tracker._scan_for(frame_with())) / 3)
+    del net.forwards[:]
+    results = [tracker.update(frame_with()) for _ in range(sweep + 6)]
+    assert net.forwards == [4] * sweep + [1, 1, 4] * 2
+    assert all(r.state is TrackState.REDETECTING for r in results) and results[-1].coverage == 1.0
+    assert [len(r.searched) for r in results[sweep:]] == [1, 1, 4] * 2, "the lost search alone, then windows"
+    found = [tracker.update(frame_with(("red", 100.0, 80.0))) for _ in range(2)]
+    assert found[-1].state is TrackState.TRACKING, "the lost search still finds it on a frame without windows"
+
+
 def test_candidate_needs_the_threshold_and_confirmation_in_a_row():
     scan = RedetectScan(H, W, (300.0, 160.0, 30.0, 20.0), 6.0, 2)
     assert not scan.propose((1.0, 2.0, 3.0, 4.0), 0.49, 0.5) and scan.candidate is None
@@ -81,6 +109,7 @@ def test_candidate_needs_the_threshold_and_confirmation_in_a_row():
 @pytest.mark.parametrize("changes,field", [({"redetect_windows": -1}, "redetect_windows"),
                                            ({"redetect_windows": 1.5}, "redetect_windows"),
                                            ({"redetect_confirm_frames": 0}, "redetect_confirm_frames"),
+                                           ({"redetect_interval": 0}, "redetect_interval"),
                                            ({"redetect_threshold": 1.5}, "redetect_threshold")])
 def test_config_validates_the_redetect_options(changes, field):
     with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):

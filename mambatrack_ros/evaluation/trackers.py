@@ -271,9 +271,10 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
         # re-detection's settings in force, defaults too: runs made before it existed, or with other defaults,
-        # must not be taken for runs with it
-        out["redetect"] = ":".join(str(spec.option(f"redetect_{name}")) for name in ("windows", "threshold",
-                                                                                      "confirm_frames"))
+        # must not be taken for runs with it; an interval of 1 is what runs did before that option existed
+        names = ("windows", "threshold", "confirm_frames") + (("interval",) if spec.option("redetect_interval") != 1
+                                                               else ())
+        out["redetect"] = ":".join(str(spec.option(f"redetect_{name}")) for name in names)
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()

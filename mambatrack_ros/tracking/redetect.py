@@ -4,9 +4,11 @@ The lost search (``lost_search_factor`` around the last confident box) never fin
 elsewhere in the frame. Long-term trackers (LTMU, SiamRPN++-LT) search the whole frame instead; on a CPU
 that costs one network pass per window, so here the windows are searched round-robin, a fixed budget per
 frame, nearest to where the target was lost first, batched with the lost search around the last confident
-box. The best of a frame's crops becomes a candidate when its score passes the threshold; the track
-resumes only after the candidate scores again on the next frame(s), searched as a normal tracking crop
-around it, so a look-alike seen once does not take the track.
+box; once the whole frame has been searched, optionally only on every ``redetect_interval``-th frame (a
+long loss then takes less of the live rate; recovery is slower, docs/redetection.md). The best of a
+frame's crops becomes a candidate when its score passes the threshold; the track resumes only after the
+candidate scores again on the next frame(s), searched as a normal tracking crop around it, so a look-alike
+seen once does not take the track.
 """
 from __future__ import annotations
 
@@ -61,9 +63,10 @@ class RedetectScan:
     factor * sqrt(w * h)``) and its centre the order (nearest windows first).
     """
 
-    def __init__(self, height: int, width: int, box: Box, factor: float, windows_per_frame: int) -> None:
-        if windows_per_frame < 1:
-            raise ValueError(f"windows_per_frame must be >= 1, got {windows_per_frame}")
+    def __init__(self, height: int, width: int, box: Box, factor: float, windows_per_frame: int,
+                 interval: int = 1) -> None:
+        if windows_per_frame < 1 or interval < 1:
+            raise ValueError(f"windows_per_frame and interval must be >= 1, got {windows_per_frame}, {interval}")
         self.height, self.width = height, width
         self.origin = box
         self.target_size = (box[2], box[3])
@@ -72,7 +75,10 @@ class RedetectScan:
         here = np.array([box[0] + box[2] / 2.0, box[1] + box[3] / 2.0])
         self.centres = centres[np.argsort(np.hypot(*(centres - here).T), kind="stable")]
         self.windows_per_frame = windows_per_frame
+        self.interval = interval
         self._cursor = 0
+        self._handed = 0  # windows handed out since the loss began
+        self._rest = 0  # frames still to skip before the next windows
         self._covered = np.zeros((-(-height // _MASK_STEP), -(-width // _MASK_STEP)), bool)
         self.candidate: Box | None = None
         self.confirmed_frames = 0
@@ -87,11 +93,19 @@ class RedetectScan:
 
     def next_sources(self) -> list[Box]:
         """This frame's windows as target-sized boxes at their centres (``sample_target`` with the factor
-        then crops exactly the window); the cursor wraps, so the frame is searched again and again.
+        then crops exactly the window); the cursor wraps, so the frame is searched again and again. After the
+        first full sweep, only every ``interval``-th frame gets windows (the others none), as each window
+        costs a network pass.
         """
+        if self._rest:
+            self._rest -= 1
+            return []
         count = min(self.windows_per_frame, len(self.centres))
         picks = [(self._cursor + k) % len(self.centres) for k in range(count)]
         self._cursor = (self._cursor + count) % len(self.centres)
+        self._handed += count
+        if self._handed >= len(self.centres):
+            self._rest = self.interval - 1
         w, h = self.target_size
         return [(float(cx - w / 2.0), float(cy - h / 2.0), w, h) for cx, cy in self.centres[picks]]
 

@@ -349,7 +349,7 @@ class Tracker:
         if self._scan is None:
             origin = limit_scale(self._confident_box, self._start_box)
             self._scan = RedetectScan(frame.shape[0], frame.shape[1], origin, self._config.lost_search_factor,
-                                      self._config.redetect_windows)
+                                      self._config.redetect_windows, self._config.redetect_interval)
         return self._scan
 
     def _window(self, size: int) -> torch.Tensor:
