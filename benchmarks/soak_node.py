@@ -82,7 +82,11 @@ def percentiles(values: list[float]) -> dict[str, float]:
 
 
 class Camera(threading.Thread):
-    """Publishes pre-built frames at ``rate`` Hz, each stamped with the wall clock just before publish."""
+    """Publishes pre-built frames at ``rate`` Hz, each stamped with the wall clock just before publish.
+
+    ``reinit(roi_pub, roi)`` sends the ROI just before the next first frame of the loop, the frame it was
+    drawn on: the square is elsewhere on the other nine, and a ROI there would template the background.
+    """
 
     def __init__(self, publisher, width: int, height: int, rate: float) -> None:
         super().__init__(name="soak-camera", daemon=True)
@@ -90,11 +94,19 @@ class Camera(threading.Thread):
         self._frames = [rgb_to_image(moving_square(i, height, width)) for i in range(0, 40, 4)]
         self.published = 0
         self.stop_event = threading.Event()
+        self._reinit: tuple | None = None
+
+    def reinit(self, roi_pub, roi: tuple[float, float, float, float]) -> None:
+        self._reinit = (roi_pub, roi)
 
     def run(self) -> None:
         next_t = time.monotonic()
         while not self.stop_event.is_set():
             msg = self._frames[self.published % len(self._frames)]
+            if self._reinit is not None and self.published % len(self._frames) == 0:
+                roi_pub, roi = self._reinit
+                self._reinit = None
+                roi_pub.publish(box_to_roi(roi))
             msg.header = make_header(time.time_ns(), "camera")
             self._pub.publish(msg)
             self.published += 1
@@ -103,11 +115,13 @@ class Camera(threading.Thread):
 
 
 def soak(duration: float, width: int, height: int, rate: float, prompt_every: float, reinit_every: float,
-         report_every: float, baseline_after: float, tolerance_pct: float, log_dir: Path) -> SoakResult:
+         report_every: float, baseline_after: float, tolerance_pct: float, log_dir: Path,
+         params: tuple[str, ...] = ()) -> SoakResult:
     result = SoakResult(duration, f"{width}x{height}", rate, baseline_after)
     roi = (240.0 * width / 1280, 300.0 * height / 720, 160.0 * width / 1280, 120.0 * height / 720)
     node = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", "device:=cpu", "-p", "checkpoint:=tiny",
-                        "-p", "diagnostics_period:=1.0"], log_dir / "soak_node.log")
+                        "-p", "diagnostics_period:=1.0", *(a for p in params for a in ("-p", p))],
+                      log_dir / "soak_node.log")
     with node, RosClient("soak") as client:
         node.wait_for_log(r"mambatrack ready", timeout=180)
         camera_pub = client.publisher(Image, "image", BEST_EFFORT)
@@ -131,7 +145,7 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
                 prompt_pub.publish(make_string(PROMPTS[prompts % len(PROMPTS)]))
                 prompts, next_prompt = prompts + 1, next_prompt + prompt_every
             if elapsed >= next_reinit:
-                roi_pub.publish(box_to_roi(roi))
+                camera.reinit(roi_pub, roi)
                 next_reinit += reinit_every
             if elapsed >= next_report or elapsed + 0.05 >= duration:
                 timed = detections.timed
@@ -145,7 +159,8 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
                 lat = w.latency_ms
                 print(f"t={w.t_s:6.1f} s  RSS {w.rss_mib:7.1f} MiB  published {w.published:6d}  "
                       f"processed {w.processed:6d}  dropped {w.dropped:6d}  latency p50/p95/max "
-                      + (f"{lat['p50']:.0f}/{lat['p95']:.0f}/{lat['max']:.0f} ms" if lat else "-"), flush=True)
+                      + (f"{lat['p50']:.0f}/{lat['p95']:.0f}/{lat['max']:.0f} ms" if lat else "-")
+                      + f"  {status.get('state', '?')} (lost {status.get('frames_lost', 0)})", flush=True)
                 next_report += report_every
         camera.stop_event.set()
         camera.join(5)
@@ -181,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--report-every", type=float, default=10.0, help="seconds between RSS / latency lines")
     p.add_argument("--baseline-after", type=float, help="RSS baseline time (default min(60, duration / 2))")
     p.add_argument("--tolerance", type=float, default=5.0, help="allowed RSS growth in %% (default 5)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="a node parameter, as ros-args -p takes it (repeatable), e.g. redetect_interval:=4")
     p.add_argument("--json", type=Path, help="also write the figures here")
     p.add_argument("--log-dir", type=Path, default=Path("/tmp/mambatrack_soak"), help="node log folder")
     args = p.parse_args(argv)
@@ -190,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
           f"re-init every {args.reinit_every:g} s, RSS baseline at {baseline:g} s; {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
     result = soak(args.duration, width, height, args.rate, args.prompt_every, args.reinit_every, args.report_every,
-                  baseline, args.tolerance, args.log_dir)
+                  baseline, args.tolerance, args.log_dir, tuple(args.param))
     lat = result.latency_ms
     print(f"\npublished {result.published}, processed {result.processed}, dropped {result.dropped} "
           f"(newest wins), worker errors {result.worker_errors}")
