@@ -146,8 +146,8 @@ class TrackerConfig:
                                    "redetecting.", low=0)
     redetect_interval: int = option(1, "Once the windows have searched the whole frame without a confirmed "
                                     "candidate, they are searched on every N-th lost frame only (the search "
-                                    "around the last confident box runs every frame), so a long loss costs "
-                                    "near the tracking rate; 1 = every frame.", low=1)
+                                    "around the last confident box runs every frame): a long loss costs fewer "
+                                    "network passes, and recovery is slower; 1 = every frame.", low=1)
     redetect_threshold: float = option(0.5, "Score in [0, 1] a re-detection window must reach to become a "
                                        "candidate, and again to confirm it (score_threshold if higher).",
                                        low=0.0, high=1.0)
