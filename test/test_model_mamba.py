@@ -37,6 +37,30 @@ def test_bidirectional_mixer_is_forward_plus_flipped_backward_averaged():
     torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-4)
 
 
+def test_stacked_weights_follow_in_place_updates_and_loads():
+    """Without a gradient the branches' stacked weights are cached; changing, loading or training them must
+    restack (the cache is keyed on every weight's storage and version).
+    """
+    torch.manual_seed(5)
+    mixer = BiMambaMixer(d_model=16, d_state=4).eval()
+    h = torch.randn(1, 9, 16)
+    with torch.no_grad():
+        first = mixer(h)
+        assert torch.equal(mixer(h), first)
+        mixer.conv1d_b.weight.mul_(-1.0)
+        changed = mixer(h)
+    assert not torch.allclose(changed, first)
+    other = BiMambaMixer(d_model=16, d_state=4).eval()
+    other.load_state_dict(mixer.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(other(h), changed)
+        mixer.load_state_dict(BiMambaMixer(d_model=16, d_state=4).state_dict())
+        assert not torch.allclose(mixer(h), changed)
+    trained = mixer(h)  # with a gradient: stacked afresh, and the weights get gradients
+    trained.sum().backward()
+    assert mixer.conv1d_b.weight.grad is not None and mixer.x_proj_b.weight.grad is not None
+
+
 def test_causal_mixer_matches_reference_and_ignores_the_future():
     torch.manual_seed(1)
     mixer = MambaMixer(d_model=12, d_state=4).eval()

@@ -191,7 +191,9 @@ def test_missing_kernel_falls_back_with_one_warning_saying_how_to_build_it(monke
 
 
 def test_portable_kernel_matches_reference_in_its_own_process():
-    """The variant for CPUs without AVX2 (one TORCH_LIBRARY per process, so not beside the loaded one)."""
+    """The variant for CPUs without AVX2, scan and conv (one TORCH_LIBRARY per process, so not beside the loaded
+    one).
+    """
     code = f"""
 import torch
 from mambatrack_ros.model import selective_scan as ss
@@ -201,6 +203,10 @@ from test_selective_scan import make_inputs
 args = make_inputs(2, 12, 150, 16, "grouped", 4)
 err = (ss._FastScan.apply(*args) - ss.selective_scan_ref(*args)).abs().max().item()
 assert err <= 1e-4, err
+x, w, b = torch.randn(2, 12, 37) * 3, torch.randn(12, 1, 4), torch.randn(12)
+with torch.no_grad():
+    conv_err = (ss.causal_conv1d_silu(x, w, b) - ss.causal_conv1d_silu_ref(x, w, b)).abs().max().item()
+assert ss._conv_kernel() is not None and conv_err <= 1e-4, conv_err
 print("ok", err)
 """
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
@@ -222,3 +228,50 @@ def test_bad_shapes_name_the_argument(field, bad):
     kwargs[field] = bad
     with pytest.raises(ValueError, match=f"selective_scan: {field} "):
         ss.selective_scan_fn(**kwargs)
+
+
+@pytest.mark.parametrize("batch, dim, length, width", [(1, 384, 320, 4), (3, 20, 13, 4), (2, 5, 1, 4),
+                                                       (1, 9, 40, 1), (2, 16, 8, 3)])
+def test_causal_conv_kernel_matches_torch_conv(fast_kernel, batch, dim, length, width):
+    """Lengths that are not a multiple of the 8 lanes, shorter than the kernel, and other kernel widths."""
+    g = torch.Generator().manual_seed(length)
+    x = torch.randn(batch, dim, length, generator=g) * 3
+    weight, bias = torch.randn(dim, 1, width, generator=g), torch.randn(dim, generator=g)
+    assert ss._conv_kernel() is not None
+    with torch.no_grad():
+        fast = ss.causal_conv1d_silu(x, weight, bias)
+    torch.testing.assert_close(fast, ss.causal_conv1d_silu_ref(x, weight, bias), rtol=1e-5, atol=1e-5)
+    assert not torch.equal(fast, ss.causal_conv1d_silu_ref(x.flip(-1), weight, bias).flip(-1)), "not causal"
+
+
+def test_causal_conv_records_gradients_through_torch(fast_kernel):
+    """The kernel has no backward: with a gradient to record, torch's conv runs, and the values agree."""
+    x = torch.randn(2, 6, 30, requires_grad=True)
+    conv = torch.nn.Conv1d(6, 6, 4, groups=6)
+    out = ss.causal_conv1d_silu(x, conv.weight, conv.bias)
+    assert out.grad_fn is not None
+    out.sum().backward()
+    assert x.grad is not None and conv.weight.grad is not None
+    with torch.no_grad():
+        torch.testing.assert_close(ss.causal_conv1d_silu(x, conv.weight, conv.bias), out.detach(), rtol=1e-5,
+                                   atol=1e-5)
+
+
+def test_kernel_built_before_the_conv_op_warns_once_and_uses_torch(fast_kernel, monkeypatch, caplog):
+    monkeypatch.setattr(ss, "_ops", object())
+    monkeypatch.setattr(ss, "_conv_checked", False)
+    monkeypatch.setattr(ss, "_conv_op", None)
+    x, weight, bias = torch.randn(1, 4, 10), torch.randn(4, 1, 4), torch.randn(4)
+    with caplog.at_level(logging.WARNING, logger=ss.__name__), torch.no_grad():
+        out = ss.causal_conv1d_silu(x, weight, bias)
+        ss.causal_conv1d_silu(x, weight, bias)
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "predates causal_conv1d_silu" in warnings[0] and "make venv" in warnings[0]
+    assert torch.equal(out, ss.causal_conv1d_silu_ref(x, weight, bias))
+
+
+def test_causal_conv_bad_shapes_say_which(fast_kernel):
+    with pytest.raises(RuntimeError, match="causal_conv1d_silu: weight"):
+        ss._conv_kernel()(torch.zeros(1, 4, 10), torch.zeros(5, 4), torch.zeros(4))
+    with pytest.raises(RuntimeError, match="causal_conv1d_silu: bias"):
+        ss._conv_kernel()(torch.zeros(1, 4, 10), torch.zeros(4, 4), torch.zeros(3))

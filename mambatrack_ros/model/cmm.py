@@ -28,7 +28,6 @@ class CrossModalMamba(nn.Module):
         super().__init__()
         dim, d_state, d_conv = config.embed_dim, config.cmm_d_state, config.d_conv
         self.d_inner = config.cmm_expand * dim
-        self.d_conv = d_conv
         rank = dt_rank_for(dim)
         self.norm_v, self.norm_vl = RMSNorm(dim), RMSNorm(dim)
         self.in_proj_v = nn.Linear(dim, self.d_inner, bias=False)
@@ -49,6 +48,6 @@ class CrossModalMamba(nn.Module):
         f_vl = self.in_proj_vl(self.norm_vl(h_vl)).transpose(1, 2)
         branches = [(self.conv1d_v, self.x_proj_v, self.dt_proj_v, self.A_log_v, self.D_v),
                     (self.conv1d_vl, self.x_proj_vl, self.dt_proj_vl, self.A_log_vl, self.D_vl)]
-        y = conv_and_scan(torch.cat([f_v, f_vl], 1), torch.cat([f_v, f_v], 1), branches, self.d_conv)
+        y = conv_and_scan(torch.cat([f_v, f_vl], 1), torch.cat([f_v, f_v], 1), branches)
         z = y[:, : self.d_inner] + y[:, self.d_inner:]
         return self.out_proj(z.transpose(1, 2).to(h_v.dtype)) + h_v

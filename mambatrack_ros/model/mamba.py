@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .selective_scan import selective_scan_fn
+from .selective_scan import causal_conv1d_silu, selective_scan_fn
 
 # Set by `scan_shapes_only`: a list collecting (batch, channels, length, d_state) of every scan.
 _shape_log: Optional[list[tuple[int, int, int, int]]] = None
@@ -148,21 +148,35 @@ def branch_layers(d_inner: int, d_state: int, d_conv: int, dt_rank: int) -> tupl
     return conv, x_proj, dt_proj
 
 
-def conv_and_scan(xs: Tensor, zs: Optional[Tensor], branches: list[Branch], d_conv: int) -> Tensor:
+def _stacked(branches: list[Branch]) -> tuple[Tensor, ...]:
+    """The K branches' weights stacked as one scan call takes them. While no gradient is recorded they are
+    cached on the first conv: at batch 1 the seven concatenations cost about as much as a layer's conv.
+
+    The cache is keyed on every weight's storage and version, so loading or moving the weights restacks them;
+    with a gradient to record they are always stacked afresh, so training sees its own weights.
+    """
+    def stack() -> tuple[Tensor, ...]:
+        return (torch.cat([b[0].weight for b in branches]), torch.cat([b[0].bias for b in branches]),
+                torch.stack([b[1].weight for b in branches]), torch.stack([b[2].weight for b in branches]),
+                torch.cat([b[2].bias for b in branches]), torch.cat([b[3] for b in branches]),
+                torch.cat([b[4] for b in branches]))
+
+    if torch.is_grad_enabled():
+        return stack()
+    owner = branches[0][0]
+    key = tuple((t.data_ptr(), t._version) for branch in branches for t in (
+        branch[0].weight, branch[0].bias, branch[1].weight, branch[2].weight, branch[2].bias, branch[3], branch[4]))
+    cached = getattr(owner, "_stacked_cache", None)
+    if cached is None or cached[0] != key:
+        cached = owner._stacked_cache = (key, stack())
+    return cached[1]
+
+
+def conv_and_scan(xs: Tensor, zs: Optional[Tensor], branches: list[Branch]) -> Tensor:
     """Causal conv1d + SiLU + S6 for K branches stacked along channels; xs, zs: (B, K*d, L)."""
-    k, length = len(branches), xs.shape[-1]
-    conv_w = torch.cat([b[0].weight for b in branches])
-    conv_b = torch.cat([b[0].bias for b in branches])
-    xs = F.silu(F.conv1d(xs, conv_w, conv_b, padding=d_conv - 1, groups=xs.shape[1])[..., :length])
-    return ssm_scan(
-        xs, k,
-        torch.stack([b[1].weight for b in branches]),
-        torch.stack([b[2].weight for b in branches]),
-        torch.cat([b[2].bias for b in branches]),
-        torch.cat([b[3] for b in branches]),
-        torch.cat([b[4] for b in branches]),
-        zs,
-    )
+    conv_w, conv_b, x_proj_w, dt_proj_w, dt_proj_b, a_log, d_skip = _stacked(branches)
+    return ssm_scan(causal_conv1d_silu(xs, conv_w, conv_b), len(branches), x_proj_w, dt_proj_w, dt_proj_b, a_log,
+                    d_skip, zs)
 
 
 class MambaMixer(nn.Module):
@@ -172,7 +186,6 @@ class MambaMixer(nn.Module):
         super().__init__()
         self.d_model = d_model
         self.d_state = d_state
-        self.d_conv = d_conv
         self.d_inner = expand * d_model
         self.dt_rank = dt_rank_for(d_model)
         self.in_proj = nn.Linear(d_model, 2 * self.d_inner, bias=False)
@@ -187,7 +200,7 @@ class MambaMixer(nn.Module):
     def forward(self, hidden: Tensor) -> Tensor:
         """hidden: (B, L, d_model) -> (B, L, d_model)."""
         x, z = self.in_proj(hidden).transpose(1, 2).chunk(2, dim=1)
-        y = conv_and_scan(x, z, self._branches(), self.d_conv)
+        y = conv_and_scan(x, z, self._branches())
         return self.out_proj(y.transpose(1, 2))
 
 
@@ -214,7 +227,7 @@ class BiMambaMixer(MambaMixer):
 
     def forward(self, hidden: Tensor) -> Tensor:
         x, z = self.in_proj(hidden).transpose(1, 2).chunk(2, dim=1)
-        y = conv_and_scan(torch.cat([x, x.flip(-1)], 1), None, self._branches(), self.d_conv)
+        y = conv_and_scan(torch.cat([x, x.flip(-1)], 1), None, self._branches())
         # Both directions are gated by SiLU(z) at the same position, so gating the combined output once
         # equals Vim's per-direction gate (with the backward z flipped), for half the gate work.
         y = (y[:, : self.d_inner] + y[:, self.d_inner:].flip(-1)) * F.silu(z.float())

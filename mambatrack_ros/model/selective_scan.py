@@ -10,6 +10,9 @@ the model calls; it picks, per call:
   installed (an AVX2+FMA and a portable variant) and only loaded here: nothing is compiled, and no build
   lock is waited on, at run time. Missing or unloadable, the reference runs, after one warning.
 
+The same compiled library holds Mamba's causal depth-wise conv1d + SiLU before the scan
+(`causal_conv1d_silu`), used on the CPU when no gradient is recorded; its reference is torch's conv.
+
 `MAMBATRACK_SCAN=ref` forces the reference everywhere; `MAMBATRACK_SCAN=fast` forbids the silent fallback
 (an error says why the fast path is missing). All paths compute in fp32 and return u's dtype.
 """
@@ -280,3 +283,39 @@ def selective_scan_fn(
         _warn_fallback()
         return selective_scan_ref(*args)
     return _FastScan.apply(*args)
+
+
+_conv_checked = False
+_conv_op: Any = None
+
+
+def _conv_kernel() -> Any:
+    """The compiled conv op, or None when the kernel is missing or was built before the op existed (warned once)."""
+    global _conv_checked, _conv_op
+    if not _conv_checked:
+        _conv_checked = True
+        if fast_scan_available():
+            try:
+                _conv_op = _ops.causal_conv1d_silu_fwd
+            except (AttributeError, RuntimeError):
+                log.warning("the installed scan kernel predates causal_conv1d_silu, so torch's conv runs instead "
+                            "(slower at batch 1); %s", _REBUILD)
+    return _conv_op
+
+
+def causal_conv1d_silu_ref(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """SiLU(causal depth-wise conv1d(x) + bias): x (B, D, L), weight (D, 1, W), bias (D,) -> (B, D, L)."""
+    width, length = weight.shape[-1], x.shape[-1]
+    return F.silu(F.conv1d(x, weight, bias, padding=width - 1, groups=x.shape[1])[..., :length])
+
+
+def causal_conv1d_silu(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """``causal_conv1d_silu_ref``, by the compiled kernel where it applies: a CPU tensor with no gradient to
+    record (the kernel has no backward), and ``MAMBATRACK_SCAN`` not ``ref``.
+    """
+    needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)
+    if x.device.type == "cpu" and not needs_grad and _scan_mode() != "ref":
+        op = _conv_kernel()
+        if op is not None:
+            return op(x, weight.reshape(weight.shape[0], -1), bias).to(x.dtype)
+    return causal_conv1d_silu_ref(x, weight, bias)

@@ -635,9 +635,55 @@ selective_scan_bwd(const at::Tensor& dout, const at::Tensor& u, const at::Tensor
           delta_bias ? sum_parts(g.dbias) : none};
 }
 
+// Mamba's causal depth-wise conv1d + bias + SiLU before the scan, forward only (the inference path; training
+// keeps torch's conv for its backward). At batch 1 torch's oneDNN depth-wise conv1d and its SiLU take about
+// 220 us on a (384, 320) map; this is one pass vectorised over time. Each row is copied behind width - 1
+// zeros, so every output is a plain dot product of the row with the kernel.
+at::Tensor causal_conv1d_silu_fwd(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias) {
+  TORCH_CHECK(x.dim() == 3, "causal_conv1d_silu: x must be (batch, dim, len), got shape ", x.sizes());
+  const int64_t batch = x.size(0), dim = x.size(1), len = x.size(2);
+  TORCH_CHECK(weight.dim() == 2 && weight.size(0) == dim && weight.size(1) >= 1,
+              "causal_conv1d_silu: weight of shape ", weight.sizes(), " must be (dim, width) with dim ", dim);
+  TORCH_CHECK(bias.dim() == 1 && bias.size(0) == dim, "causal_conv1d_silu: bias of shape ", bias.sizes(),
+              " must be (", dim, ")");
+  const int64_t width = weight.size(1);
+  const auto x32 = as_f32(x), w32 = as_f32(weight), b32 = as_f32(bias);
+  auto out = at::empty({batch, dim, len}, x32.options());
+  const float* xp = x32.data_ptr<float>();
+  const float* wp = w32.data_ptr<float>();
+  const float* bp = b32.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  const int64_t padded = width - 1 + round8(len) + kLanes;
+  const int64_t grain = std::max<int64_t>(1, kMinWorkPerThread / std::max<int64_t>(1, 2 * len));
+  at::parallel_for(0, batch * dim, grain, [&](int64_t begin, int64_t end) {
+    std::vector<float> row(padded, 0.f);
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t c = r % dim;
+      std::memcpy(row.data() + width - 1, xp + r * len, sizeof(float) * len);
+      const float* w = wp + c * width;
+      const V8 b = V8::set1(bp[c]);
+      float* o = op + r * len;
+      for (int64_t t = 0; t < len; t += kLanes) {
+        V8 acc = b;
+        for (int64_t k = 0; k < width; ++k) acc = fma(V8::set1(w[k]), V8::load(row.data() + t + k), acc);
+        const V8 y = acc * sigmoid(acc);
+        if (t + kLanes <= len) {
+          y.store(o + t);
+        } else {
+          float tail[kLanes];
+          y.store(tail);
+          std::memcpy(o + t, tail, sizeof(float) * (len - t));
+        }
+      }
+    }
+  });
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(mambatrack_scan, m) {
   m.def("selective_scan_fwd", &selective_scan_fwd);
   m.def("selective_scan_bwd", &selective_scan_bwd);
+  m.def("causal_conv1d_silu_fwd", &causal_conv1d_silu_fwd);
 }
