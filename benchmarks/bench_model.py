@@ -47,6 +47,17 @@ def rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def ban_rows(encoder: torch.nn.Module, feat_z: torch.Tensor, search: torch.Tensor,
+             iters: int) -> dict[str, tuple[float, float]]:
+    """The ``ban`` aid alone, at batch 1 and at a re-detection frame's 3 crops (the lost search and 2 windows)."""
+    feat_x = encoder.stem(search)
+    rows = {}
+    for batch in (1, 3):
+        z, x = feat_z.expand(batch, -1, -1, -1), feat_x.expand(batch, -1, -1, -1)
+        rows[f"ban matching aid, batch {batch}"] = median_ms(lambda z=z, x=x: encoder.ban(z, x), iters)
+    return rows
+
+
 def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
@@ -80,6 +91,7 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
             f"stem, template {cfg.template_size}x{cfg.template_size}": median_ms(
                 lambda: model.backbone.stem(template), iters),
             "visual encoder (search stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
+            **(ban_rows(model.backbone, feat_z, search, iters) if model.backbone.ban is not None else {}),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
             "head + decode": median_ms(head, iters),
             "track (a frame: template features cached)": median_ms(lambda: model.track(feat_z, search, text), iters),

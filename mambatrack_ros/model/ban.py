@@ -37,8 +37,8 @@ class DepthwiseCorrelation(nn.Module):
 
     The sliding is one depthwise convolution with fixed one-hot kernels that lays each search position's 4x4
     neighbourhood out along channels, then a product with the template kernel summed over those 16: three ops
-    whatever the batch, where a loop over the 16 offsets costs 32 (onnxruntime: 3.5 -> 3.2 ms for the whole aid
-    at batch 1, 8.0 -> 5.5 ms for a re-detection batch of 3).
+    whatever the batch, where a loop over the 16 offsets costs 32 (in onnxruntime the whole aid ran about 10 %
+    faster at batch 1 and 30 % at a re-detection batch of 3).
     """
 
     def __init__(self, channels: int) -> None:
