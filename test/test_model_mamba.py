@@ -59,6 +59,11 @@ def test_stacked_weights_follow_in_place_updates_and_loads():
     trained = mixer(h)  # with a gradient: stacked afresh, and the weights get gradients
     trained.sum().backward()
     assert mixer.conv1d_b.weight.grad is not None and mixer.x_proj_b.weight.grad is not None
+    with torch.inference_mode():  # weights made there keep no version: stacked afresh, every call
+        made_there = BiMambaMixer(d_model=16, d_state=4).eval()
+        before = made_there(h)
+        made_there.conv1d.weight.mul_(-1.0)
+        assert not torch.allclose(made_there(h), before)
 
 
 def test_causal_mixer_matches_reference_and_ignores_the_future():

@@ -152,8 +152,9 @@ def _stacked(branches: list[Branch]) -> tuple[Tensor, ...]:
     """The K branches' weights stacked as one scan call takes them. While no gradient is recorded they are
     cached on the first conv: at batch 1 the seven concatenations cost about as much as a layer's conv.
 
-    The cache is keyed on every weight's storage and version, so loading or moving the weights restacks them;
-    with a gradient to record they are always stacked afresh, so training sees its own weights.
+    The cache is keyed on every weight's storage and version, so loading or moving the weights restacks them.
+    With a gradient to record they are always stacked afresh, so training sees its own weights; so are weights
+    made inside ``torch.inference_mode``, which keep no version to key on.
     """
     def stack() -> tuple[Tensor, ...]:
         return (torch.cat([b[0].weight for b in branches]), torch.cat([b[0].bias for b in branches]),
@@ -161,11 +162,11 @@ def _stacked(branches: list[Branch]) -> tuple[Tensor, ...]:
                 torch.cat([b[2].bias for b in branches]), torch.cat([b[3] for b in branches]),
                 torch.cat([b[4] for b in branches]))
 
-    if torch.is_grad_enabled():
+    weights = [t for b in branches for t in (b[0].weight, b[0].bias, b[1].weight, b[2].weight, b[2].bias, b[3], b[4])]
+    if torch.is_grad_enabled() or any(t.is_inference() for t in weights):
         return stack()
     owner = branches[0][0]
-    key = tuple((t.data_ptr(), t._version) for branch in branches for t in (
-        branch[0].weight, branch[0].bias, branch[1].weight, branch[2].weight, branch[2].bias, branch[3], branch[4]))
+    key = tuple((t.data_ptr(), t._version) for t in weights)
     cached = getattr(owner, "_stacked_cache", None)
     if cached is None or cached[0] != key:
         cached = owner._stacked_cache = (key, stack())
