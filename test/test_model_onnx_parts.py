@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import logging
+import os
 
 import pytest
 import torch
 
+from mambatrack_ros.model import onnx_cache, onnx_parts
 from mambatrack_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.onnx_parts import OnnxPart, use_onnxruntime
@@ -78,3 +80,77 @@ def test_a_part_that_fails_to_export_stays_in_torch(caplog) -> None:
     assert "head.size" not in swapped and "backbone.stem" in swapped
     assert "head.size stays in torch" in caplog.text
     assert isinstance(model.head.size, SingularValues)
+
+
+def _count_exports(monkeypatch) -> list[str]:
+    exported: list[str] = []
+    real = torch.onnx.export
+
+    def counting(module, *args, **kwargs):
+        exported.append(type(module).__name__)
+        return real(module, *args, **kwargs)
+
+    monkeypatch.setattr(onnx_parts.torch.onnx, "export", counting)
+    return exported
+
+
+def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, tmp_path, crops, caplog) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    exported = _count_exports(monkeypatch)
+    torch.manual_seed(3)
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, build_model(get_preset("tiny")))
+    first = load_checkpoint(path).eval()
+    swapped = use_onnxruntime(first)
+    assert len(exported) == len(swapped) == len(list((tmp_path / "onnx").glob("*.onnx")))
+    again = load_checkpoint(path).eval()
+    with caplog.at_level(logging.INFO, logger="mambatrack_ros.model.onnx_parts"):
+        assert use_onnxruntime(again) == swapped
+    assert len(exported) == len(swapped), "the second load exported again"
+    assert f"{len(swapped)} of {len(swapped)} graphs from the cache" in caplog.text
+    template, search = crops
+    with torch.inference_mode():
+        assert torch.equal(first(template, search)["score_map"], again(template, search)["score_map"])
+    changed = load_checkpoint(path).eval()
+    with torch.no_grad():
+        changed.head.ctr[0][0].weight.mul_(2.0)  # new weights in one part: only that graph is exported again
+    use_onnxruntime(changed)
+    assert exported[len(swapped):] == ["Sequential"]
+
+
+def test_a_broken_cached_graph_is_exported_again(monkeypatch, tmp_path, caplog) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    torch.manual_seed(4)
+    use_onnxruntime(build_model(get_preset("tiny")).eval())
+    for graph in (tmp_path / "onnx").glob("*.onnx"):
+        graph.write_bytes(graph.read_bytes()[:100])  # truncated, as by a full disk
+    exported = _count_exports(monkeypatch)
+    torch.manual_seed(4)  # the same weights, so the same keys
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_parts"):
+        swapped = use_onnxruntime(build_model(get_preset("tiny")).eval())
+    assert len(exported) == len(swapped) == 5
+    assert "the cached ONNX graph does not load" in caplog.text
+
+
+def test_no_cache_when_turned_off_or_unwritable(monkeypatch, tmp_path, caplog) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, "")
+    assert onnx_cache.cache_dir() is None
+    assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 5
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(blocker))
+    monkeypatch.setattr(onnx_cache, "_warned_unwritable", False)
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_cache"):
+        assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 5
+    assert caplog.text.count("cannot keep exported ONNX graphs") == 1
+
+
+def test_the_cache_keeps_the_most_recently_used_graphs(monkeypatch, tmp_path) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    monkeypatch.setattr(onnx_cache, "MAX_GRAPHS", 3)
+    for i in range(5):
+        onnx_cache.store(f"key{i}", b"graph")
+        os.utime(tmp_path / "onnx" / f"key{i}.onnx", (1000 + i, 1000 + i))
+    onnx_cache.store("key5", b"graph")
+    assert sorted(p.stem for p in (tmp_path / "onnx").glob("*.onnx")) == ["key3", "key4", "key5"]
+    assert onnx_cache.load("key0") is None and onnx_cache.load("key5") == b"graph"

@@ -6,9 +6,10 @@ on this loaded 2-core machine). Only the parts without a selective scan are expo
 ``ban`` matching aid and the centre head's three towers. The Mamba layers stay in torch with the compiled scan
 kernel.
 
-The graphs are exported from the weights just loaded, when the tracker loads its checkpoint (about 1-3 s),
-so nothing has to be kept in step with the ``.pt`` file. A part that fails to export stays in torch, with
-the reason logged.
+The graphs are exported from the weights just loaded, when the tracker loads its checkpoint, so nothing has to
+be kept in step with the ``.pt`` file; ``onnx_cache`` keeps them between runs under a key of those weights and
+this code (an export takes about 2 s, a cached graph milliseconds). A part that fails to export stays in torch,
+with the reason logged.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import warnings
 import torch
 from torch import Tensor, nn
 
+from mambatrack_ros.model import onnx_cache
 from mambatrack_ros.types import RUNTIMES
 
 log = logging.getLogger(__name__)
@@ -42,25 +44,39 @@ class OnnxPart(nn.Module):
         return f"{self.name}, onnxruntime"
 
 
-def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str, threads: int) -> OnnxPart:
-    """``module`` as an onnxruntime session; batch, height and width of each input stay dynamic (one graph for
-    template and search crops). Idle intra-op threads sleep instead of spinning, as torch's do here (OMP PASSIVE).
+def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str, threads: int) -> tuple[OnnxPart, bool]:
+    """``module`` as an onnxruntime session, and whether its graph came from the cache. Batch, height and width of
+    each input stay dynamic (one graph for template and search crops). Idle intra-op threads sleep instead of
+    spinning, as torch's do here (OMP PASSIVE).
     """
-    import onnxruntime as ort
-
+    key = onnx_cache.graph_key(module, examples, name)
+    graph = onnx_cache.load(key)
+    if graph is not None:
+        try:
+            return OnnxPart(_session(graph, threads), name), True
+        except Exception as exc:  # a truncated or foreign file: onnxruntime raises its own types
+            log.warning("%s: the cached ONNX graph does not load (%s: %s); exporting it again", name,
+                        type(exc).__name__, exc)
     buffer = io.BytesIO()
     names = [f"x{i}" for i in range(len(examples))]
     with warnings.catch_warnings():  # the TorchScript exporter is deprecated; the new one needs onnxscript
         warnings.simplefilter("ignore")
         torch.onnx.export(module.eval(), examples, buffer, input_names=names, output_names=["y"],
                           dynamic_axes={n: {0: "batch", 2: "height", 3: "width"} for n in names}, dynamo=False)
+    part = OnnxPart(_session(buffer.getvalue(), threads), name)
+    onnx_cache.store(key, buffer.getvalue())
+    return part, False
+
+
+def _session(graph: bytes, threads: int) -> object:
+    import onnxruntime as ort
+
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.log_severity_level = 3
-    session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
-    return OnnxPart(session, name)
+    return ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
 
 
 def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
@@ -87,16 +103,18 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     if model.backbone.ban is not None:
         side = cfg.template_size // cfg.stride
         parts["backbone.ban"] = (torch.zeros(1, cfg.embed_dim, side, side), feat)
-    swapped = []
+    swapped, cached = [], 0
     for name, example in parts.items():
         parent_name, _, attr = name.rpartition(".")
         parent = model.get_submodule(parent_name)
         try:
-            setattr(parent, attr, export_part(getattr(parent, attr), example, name, threads))
+            part, from_cache = export_part(getattr(parent, attr), example, name, threads)
         except Exception as exc:  # the exporter and onnxruntime raise many types; torch still runs the part
             log.warning("%s stays in torch: its onnxruntime export failed (%s: %s)", name, type(exc).__name__, exc)
         else:
+            setattr(parent, attr, part)
             swapped.append(name)
-    log.info("onnxruntime runs %s (%d threads; exported in %.1f s)", ", ".join(swapped) or "nothing", threads,
-             time.perf_counter() - start)
+            cached += from_cache
+    log.info("onnxruntime runs %s (%d threads; %d of %d graphs from the cache, %.1f s)",
+             ", ".join(swapped) or "nothing", threads, cached, len(swapped), time.perf_counter() - start)
     return swapped
