@@ -3,8 +3,11 @@ from __future__ import annotations
 
 import pytest
 import torch
-from test_training import moving_box_clip, optimise, small_model
+from test_training import SMALL, moving_box_clip, optimise, small_model
 
+from mambatrack_ros.model.ban import load_nanotrack_head
+from mambatrack_ros.model.mambatrack import build_model
+from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.model.stems import load_nanotrack_stem
 from mambatrack_ros.training.distill import StemDistillation
 from mambatrack_ros.training.runtime import TrainConfig, param_groups
@@ -44,6 +47,31 @@ def test_a_student_starting_as_the_teacher_is_pulled_back_after_darkening(v3_wei
     loss, stats = objective(batch)
     assert stats["Loss/distill"] == 0.0
     loss.backward()  # the zero term keeps the graph whole
+
+
+def test_the_response_map_of_the_ban_aid_is_pulled_to_the_day_teachers(v3_weights):
+    """The student starts as upstream (stem and head) and sees darkened crops: its foreground map is off the
+    teacher's day map, and training on the response term alone brings it closer.
+    """
+    model = small_model()
+    load_nanotrack_stem(model.backbone.stem, v3_weights)
+    load_nanotrack_head(model.backbone.ban, v3_weights, model.backbone.stem.neck)
+    distill = StemDistillation(v3_weights, model.config.embed_dim, response=True)
+    objective = TrackerObjective(model, distill=distill, distill_weight=0.0, response_weight=50.0)
+    batch = torch.utils.data.default_collate([day_pairs()[i] for i in range(4)])
+    losses = optimise(objective, batch, steps=6, lr=1e-3, stat="Loss/distill_response")
+    assert losses[-1] < losses[0] - 0.005, f"response distillation loss did not fall: {losses}"
+
+    batch["has_day"] = torch.zeros(4, dtype=torch.bool)
+    loss, stats = objective(batch)
+    assert stats["Loss/distill_response"] == 0.0
+    loss.backward()  # the zero term keeps the graph whole
+
+
+def test_response_distillation_needs_the_ban_aid(v3_weights):
+    model = build_model(get_preset("tiny").replace(**SMALL, match="pixelwise"))
+    with pytest.raises(ValueError, match="needs the ban matching aid"):
+        TrackerObjective(model, distill=StemDistillation(v3_weights, 96, response=True), response_weight=1.0)
 
 
 def test_the_teacher_is_not_saved_with_the_distillation_state(v3_weights):

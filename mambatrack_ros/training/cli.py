@@ -86,6 +86,9 @@ def parser() -> argparse.ArgumentParser:
                      help="nanotrackv3.pth: the day teacher whose stem features the student's stem learns on "
                           "darkened crops (pairs with a daylight original only)")
     trk.add_argument("--distill-weight", type=float, default=1.0, help="weight of the distillation loss")
+    trk.add_argument("--distill-response-weight", type=float, default=0.0,
+                     help="weight of the response-map distillation: the ban aid's foreground map on the night "
+                          "crops pulled to the day teacher's (needs --distill and the ban aid; 0 = off)")
     trk.add_argument("--stem-weights", default="", metavar="PTH",
                      help="nanotrackv3.pth: load the pretrained stem (presets with the nanotrack_v3 stem)")
     trk.add_argument("--ban-weights", default="", metavar="PTH",
@@ -135,6 +138,7 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        dark_prob=getattr(args, "dark_prob", 0.0), aspect_jitter=getattr(args, "aspect_jitter", 0.0),
                        enhance_prob=getattr(args, "enhance_prob", 0.0),
                        distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
+                       distill_response_weight=getattr(args, "distill_response_weight", 0.0),
                        stem_weights=getattr(args, "stem_weights", ""), ban_weights=getattr(args, "ban_weights", ""),
                        stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
                        stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every)
@@ -215,8 +219,12 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
         model.requires_grad_(True)
         freeze_for_stage2(model)
         validate = (lambda m: validate_sets(m, val_sets, args.val_frames, val_cfg)) if val_sets else None
-        distill = StemDistillation(cfg.distill, model.config.embed_dim).to(d.device) if cfg.distill else None
-        objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight)
+        if cfg.distill_response_weight > 0 and not cfg.distill:
+            raise ValueError("--distill-response-weight needs --distill (the teacher's weights)")
+        distill = (StemDistillation(cfg.distill, model.config.embed_dim, response=cfg.distill_response_weight > 0)
+                   .to(d.device) if cfg.distill else None)
+        objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight,
+                                     response_weight=cfg.distill_response_weight)
         freeze = cfg.stem_freeze_steps > 0
         return Stage(model, objective, PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed,
                                                    keep_day=distill is not None), validate, "auc", aux=distill,

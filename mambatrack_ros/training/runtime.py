@@ -60,6 +60,7 @@ class TrainConfig:
     enhance_prob: float = 0.0  # stage 2: share of night crops passed through the frozen enhancer
     distill: str = ""  # stage 2: nanotrackv3.pth, the day teacher of the stem distillation ("" = off)
     distill_weight: float = 1.0
+    distill_response_weight: float = 0.0  # stage 2: the ban aid's response pulled to the teacher's (0 = off)
     stem_weights: str = ""  # nanotrackv3.pth: the pretrained stem of a model built fresh or from --init
     ban_weights: str = ""  # nanotrackv3.pth: the pretrained head of the ban matching aid (after the stem's)
     stem_freeze_steps: int = 0  # steps with the pretrained stem frozen

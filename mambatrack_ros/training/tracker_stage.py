@@ -42,17 +42,26 @@ class TrackerObjective(nn.Module):
 
     def __init__(self, model: MambaTrack, enhance_prob: float = 0.0,
                  enhance_threshold: float = TrackerConfig().enhance_threshold,
-                 distill: StemDistillation | None = None, distill_weight: float = 1.0):
+                 distill: StemDistillation | None = None, distill_weight: float = 1.0,
+                 response_weight: float = 0.0):
         super().__init__()
         self.model, self.enhance_prob, self.enhance_threshold = model, enhance_prob, enhance_threshold
-        self.distill, self.distill_weight = distill, distill_weight
+        self.distill, self.distill_weight, self.response_weight = distill, distill_weight, response_weight
         self._stem_out: list[torch.Tensor] = []
+        self._logits_out: list[torch.Tensor] = []
         if distill is not None:  # the student's stem maps, template then search, of the forward just run
-            distilled_module(model.backbone.stem).register_forward_hook(self._keep_stem_output)
+            distilled_module(model.backbone.stem).register_forward_hook(self._keep(self._stem_out))
+            if distill.response:
+                if model.backbone.ban is None:
+                    raise ValueError("response distillation needs the ban matching aid (match: ...+ban)")
+                model.backbone.ban.head.cls_logits.register_forward_hook(self._keep(self._logits_out))
 
-    def _keep_stem_output(self, module: nn.Module, args: tuple, out: torch.Tensor) -> None:
-        if module.training:  # not during validation, which runs thousands of frames between steps
-            self._stem_out.append(out)
+    @staticmethod
+    def _keep(into: list[torch.Tensor]):
+        def hook(module: nn.Module, args: tuple, out: torch.Tensor) -> None:
+            if module.training:  # not during validation, which runs thousands of frames between steps
+                into.append(out)
+        return hook
 
     def text_features(self, prompts: list[str], device: torch.device) -> torch.Tensor:
         """One batched encoding of the distinct prompts, gathered back to batch order."""
@@ -77,6 +86,7 @@ class TrackerObjective(nn.Module):
             template, search = self.maybe_enhance(template, pick), self.maybe_enhance(search, pick)
         text = self.text_features(list(batch["prompt"]), device)
         self._stem_out.clear()
+        self._logits_out.clear()
         out = self.model(template, search, text)
         box = batch["box"].to(device)
         cfg = self.model.config
@@ -84,8 +94,10 @@ class TrackerObjective(nn.Module):
         loss, stats = tracking_loss(out, xywh_to_cxcywh(box), heatmap)
         stats = {k: float(v) for k, v in stats.items()}
         if self.distill is not None:
-            distill = self.distill.loss(self._stem_out, [batch["template_day"], batch["search_day"]],
-                                        batch["has_day"])
-            loss = loss + self.distill_weight * distill
+            distill, response = self.distill.loss(self._stem_out, [batch["template_day"], batch["search_day"]],
+                                                  batch["has_day"], self._logits_out[0] if self._logits_out else None)
+            loss = loss + self.distill_weight * distill + self.response_weight * response
             stats["Loss/distill"] = float(distill.detach())
+            if self.distill.response:
+                stats["Loss/distill_response"] = float(response.detach())
         return loss, stats
