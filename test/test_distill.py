@@ -26,6 +26,20 @@ def day_pairs(n: int = 16) -> PairDataset:
     return PairDataset([(source, 1.0)], PairConfig(dark_prob=1.0), length=n, seed=0, keep_day=True)
 
 
+def train_as_upstream(v3_weights, stat: str, distill_weight: float, response_weight: float = 0.0):
+    """A student whose stem and ``ban`` head start as upstream's, 6 steps on darkened pairs with the term given
+    weight (it leads the loss here): the objective, the batch and ``stat`` after each step.
+    """
+    model = small_model()
+    load_nanotrack_stem(model.backbone.stem, v3_weights)
+    load_nanotrack_head(model.backbone.ban, v3_weights, model.backbone.stem.neck)
+    distill = StemDistillation(v3_weights, model.config.embed_dim, response=response_weight > 0)
+    objective = TrackerObjective(model, distill=distill, distill_weight=distill_weight,
+                                 response_weight=response_weight)
+    batch = torch.utils.data.default_collate([day_pairs()[i] for i in range(4)])
+    return objective, batch, optimise(objective, batch, steps=6, lr=1e-3, stat=stat)
+
+
 def test_the_student_sees_the_darkened_crop_and_the_teacher_the_day_crop():
     item = day_pairs()[0]
     assert item["has_day"] is True
@@ -34,12 +48,7 @@ def test_the_student_sees_the_darkened_crop_and_the_teacher_the_day_crop():
 
 
 def test_a_student_starting_as_the_teacher_is_pulled_back_after_darkening(v3_weights):
-    model = small_model()
-    load_nanotrack_stem(model.backbone.stem, v3_weights)
-    objective = TrackerObjective(model, distill=StemDistillation(v3_weights, model.config.embed_dim),
-                                 distill_weight=50.0)  # the distillation term leads here
-    batch = torch.utils.data.default_collate([day_pairs()[i] for i in range(4)])
-    losses = optimise(objective, batch, steps=6, lr=1e-3, stat="Loss/distill")
+    objective, batch, losses = train_as_upstream(v3_weights, "Loss/distill", distill_weight=50.0)
     assert 0.02 < losses[0], "darkened crops must move the pretrained stem's features off the day ones"
     assert losses[-1] < losses[0] - 0.01, f"distillation loss did not fall: {losses}"
 
@@ -53,13 +62,8 @@ def test_the_response_map_of_the_ban_aid_is_pulled_to_the_day_teachers(v3_weight
     """The student starts as upstream (stem and head) and sees darkened crops: its foreground map is off the
     teacher's day map, and training on the response term alone brings it closer.
     """
-    model = small_model()
-    load_nanotrack_stem(model.backbone.stem, v3_weights)
-    load_nanotrack_head(model.backbone.ban, v3_weights, model.backbone.stem.neck)
-    distill = StemDistillation(v3_weights, model.config.embed_dim, response=True)
-    objective = TrackerObjective(model, distill=distill, distill_weight=0.0, response_weight=50.0)
-    batch = torch.utils.data.default_collate([day_pairs()[i] for i in range(4)])
-    losses = optimise(objective, batch, steps=6, lr=1e-3, stat="Loss/distill_response")
+    objective, batch, losses = train_as_upstream(v3_weights, "Loss/distill_response", distill_weight=0.0,
+                                                 response_weight=50.0)
     assert losses[-1] < losses[0] - 0.005, f"response distillation loss did not fall: {losses}"
 
     batch["has_day"] = torch.zeros(4, dtype=torch.bool)
