@@ -70,9 +70,12 @@ def load(key: str) -> bytes | None:
     path = folder / f"{key}.onnx"
     try:
         graph = path.read_bytes()
-        os.utime(path)  # recently used: the last to be pruned
     except OSError:
         return None
+    try:
+        os.utime(path)  # recently used: the last to be pruned
+    except OSError:  # a read-only cache still serves its graphs
+        pass
     return graph
 
 
