@@ -47,28 +47,21 @@ def test_the_student_sees_the_darkened_crop_and_the_teacher_the_day_crop():
     assert item["search"].mean() < 0.7 * day, "dark_prob=1 must darken the student's crop only"
 
 
-def test_a_student_starting_as_the_teacher_is_pulled_back_after_darkening(v3_weights):
-    objective, batch, losses = train_as_upstream(v3_weights, "Loss/distill", distill_weight=50.0)
-    assert 0.02 < losses[0], "darkened crops must move the pretrained stem's features off the day ones"
-    assert losses[-1] < losses[0] - 0.01, f"distillation loss did not fall: {losses}"
-
-    batch["has_day"] = torch.zeros(4, dtype=torch.bool)
-    loss, stats = objective(batch)
-    assert stats["Loss/distill"] == 0.0
-    loss.backward()  # the zero term keeps the graph whole
-
-
-def test_the_response_map_of_the_ban_aid_is_pulled_to_the_day_teachers(v3_weights):
-    """The student starts as upstream (stem and head) and sees darkened crops: its foreground map is off the
-    teacher's day map, and training on the response term alone brings it closer.
+@pytest.mark.parametrize("stat, weights, first_over, fall", [
+    ("Loss/distill", dict(distill_weight=50.0), 0.02, 0.01),  # the stem's features
+    ("Loss/distill_response", dict(distill_weight=0.0, response_weight=50.0), 0.0, 0.005),  # the ban aid's map
+])
+def test_a_student_starting_as_upstream_is_pulled_back_after_darkening(v3_weights, stat, weights, first_over, fall):
+    """Darkened crops move the pretrained student off the day teacher; the term alone brings it back, and a batch
+    without day crops gives a zero term on a whole graph.
     """
-    objective, batch, losses = train_as_upstream(v3_weights, "Loss/distill_response", distill_weight=0.0,
-                                                 response_weight=50.0)
-    assert losses[-1] < losses[0] - 0.005, f"response distillation loss did not fall: {losses}"
+    objective, batch, losses = train_as_upstream(v3_weights, stat, **weights)
+    assert first_over < losses[0], "darkened crops must move the student off the day teacher"
+    assert losses[-1] < losses[0] - fall, f"{stat} did not fall: {losses}"
 
     batch["has_day"] = torch.zeros(4, dtype=torch.bool)
     loss, stats = objective(batch)
-    assert stats["Loss/distill_response"] == 0.0
+    assert stats[stat] == 0.0
     loss.backward()  # the zero term keeps the graph whole
 
 
