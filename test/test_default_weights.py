@@ -96,7 +96,7 @@ def test_redetection_finds_the_target_again_after_it_left_the_view(one_thread):
         held = [i for i in range(back, len(seq)) if results[i].state is TrackState.TRACKING
                 and iou(np.array([results[i].box]), seq.boxes[i:i + 1])[0] > 0.3]
         recovered[seed] = held[0] - back if held else None
-    assert sum(frames is not None and frames <= 10 for frames in recovered.values()) >= 2, recovered
+    assert sum(n is not None and n <= 10 for n in recovered.values()) >= 2, recovered
 
 
 def test_redetection_never_fires_while_the_target_is_held(one_thread):

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mambatrack_ros.model.ban import BanMatch, load_nanotrack_head
+from mambatrack_ros.model.ban import BanHead, BanMatch, load_nanotrack_head
 from mambatrack_ros.model.stems import NANOTRACK_V3_CHANNELS, NanoTrackStem, load_nanotrack_stem
 
 
@@ -38,11 +38,11 @@ class StemDistillation(nn.Module):
         teacher = NanoTrackStem()
         load_nanotrack_stem(teacher, teacher_weights)
         self._teacher = [teacher.eval().requires_grad_(False)]  # a list: not a submodule, so not in aux state
-        self._head: list[BanMatch] = []
+        self._head: list[BanHead] = []
         if response:  # upstream's head on upstream's backbone: nothing folded in
-            head = BanMatch(NANOTRACK_V3_CHANNELS)
-            load_nanotrack_head(head, teacher_weights)
-            self._head.append(head.eval().requires_grad_(False))
+            match = BanMatch(NANOTRACK_V3_CHANNELS)
+            load_nanotrack_head(match, teacher_weights)
+            self._head.append(match.head.eval().requires_grad_(False))
         self.proj = (nn.Identity() if student_dim == NANOTRACK_V3_CHANNELS
                      else nn.Conv2d(student_dim, NANOTRACK_V3_CHANNELS, 1))
 
@@ -78,7 +78,7 @@ class StemDistillation(nn.Module):
             feature = torch.cat(distances).mean()
         response = zero_response
         if self._head and student_logits is not None and student_logits.requires_grad:
-            head = self._head[0].head.to(student_logits.device)
+            head = self._head[0].to(student_logits.device)
             with torch.no_grad():
                 cls, _ = head.towers(*targets)
                 teacher_fg = head.cls_logits(cls).softmax(dim=1)[:, 1]
