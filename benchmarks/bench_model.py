@@ -76,10 +76,7 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
         fused = model.cmm(tokens[:, n_z:], tokens[:, :n_z], text)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(1, -1, s, s).contiguous()
-
-        def head() -> object:
-            score, size, offset = model.head(feat)
-            return model.head.cal_bbox(score, size, offset)
+        feat_x = model.backbone.stem(search)
 
         slow = max(1, iters // 10)
         rows = {
@@ -93,7 +90,7 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
             "visual encoder (search stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
             **(ban_rows(model.backbone, feat_z, search, iters) if model.backbone.ban is not None else {}),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
-            "head + decode": median_ms(head, iters),
+            f"head + decode (box: {cfg.box})": median_ms(lambda: model.maps(feat, feat_z, feat_x), iters),
             "track (a frame: template features cached)": median_ms(lambda: model.track(feat_z, search, text), iters),
             "enhance(search) + track": median_ms(lambda: model.track(feat_z, model.enhance(search), text), slow),
         }

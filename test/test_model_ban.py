@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mambatrack_ros.model import CheckpointError, build_model, get_preset
-from mambatrack_ros.model.ban import BanMatch, load_nanotrack_head
+from mambatrack_ros.model.ban import BanBox, BanHead, BanMatch, BoxBranch, load_nanotrack_head
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 
 # fp32 on both sides; measured max abs difference 2e-6 on logits up to ~6 and 1e-4 on distances up to ~76
@@ -38,7 +38,7 @@ def test_head_matches_the_onnx_head_on_real_maps(shared_data, pth, stem_maps) ->
     ort = pytest.importorskip("onnxruntime")
     _, feat_z, feat_x = stem_maps
     head = BanMatch(96)
-    load_nanotrack_head(head, pth)
+    load_nanotrack_head(head.head, pth)
     session = ort.InferenceSession(str(shared_data / "models" / "nanotrack_v3" / "nanotrack_head.onnx"))
     want = session.run(None, {"input1": feat_z.numpy(), "input2": feat_x.numpy()})
     with torch.no_grad():
@@ -56,8 +56,8 @@ def test_the_stem_projection_is_folded_into_the_head(pth, stem_maps) -> None:
     torch.manual_seed(0)
     torch.nn.init.normal_(stem.neck[0].weight, std=0.2)  # any invertible projection, as a trained one is
     plain, folded = BanMatch(96), BanMatch(96)
-    load_nanotrack_head(plain, pth)
-    load_nanotrack_head(folded, pth, stem.neck)
+    load_nanotrack_head(plain.head, pth)
+    load_nanotrack_head(folded.head, pth, stem.neck)
     with torch.no_grad():
         want = plain.head.eval()(feat_z, feat_x)
         got = folded.head.eval()(stem.neck(feat_z), stem.neck(feat_x))
@@ -76,10 +76,10 @@ def test_a_fresh_aid_leaves_the_tokens_unchanged_until_trained() -> None:
 
 def test_wrong_files_are_refused(pth, tmp_path) -> None:
     with pytest.raises(CheckpointError, match="NanoTrack v3 head .* shape mismatch"):
-        load_nanotrack_head(BanMatch(96), pth.parent / "nanotrackv2.pth")  # 64-channel v2 head: shapes differ
+        load_nanotrack_head(BanHead(), pth.parent / "nanotrackv2.pth")  # 64-channel v2 head: shapes differ
     torch.save({"state_dict": {"backbone.features.0.0.weight": torch.zeros(16, 3, 3, 3)}}, tmp_path / "b.pth")
     with pytest.raises(CheckpointError, match="no 'ban_head"):
-        load_nanotrack_head(BanMatch(96), tmp_path / "b.pth")
+        load_nanotrack_head(BoxBranch(), tmp_path / "b.pth")
 
 
 def test_presets_name_the_aid() -> None:
@@ -101,7 +101,7 @@ def test_training_loads_the_head_after_the_stem(pth, stem_maps) -> None:
     model = _initial_model(TrainConfig(preset="tiny", stem_weights=str(pth), ban_weights=str(pth)), None,
                            torch.device("cpu")).eval()
     reference = BanMatch(96)
-    load_nanotrack_head(reference, pth)
+    load_nanotrack_head(reference.head, pth)
     neck = model.backbone.stem.neck
     with torch.no_grad():
         want = reference.head.eval()(feat_z, feat_x)[0]
@@ -109,3 +109,61 @@ def test_training_loads_the_head_after_the_stem(pth, stem_maps) -> None:
     torch.testing.assert_close(got, want, atol=1e-3 * float(want.abs().max()), rtol=0)
     with pytest.raises(ValueError, match="match 'none', without ban"):
         _initial_model(TrainConfig(preset="paper", ban_weights=str(pth)), None, torch.device("cpu"))
+
+
+def test_the_box_branch_decodes_upstream_boxes_onto_the_tokens(pth, stem_maps) -> None:
+    """``box: ban``: each token's box is the mean of the boxes of the up to four cells around it, each decoded as
+    upstream decodes it (the cell's point minus / plus its distances, on the 256 crop).
+    """
+    _, feat_z, feat_x = stem_maps
+    head, box = BanHead(), BanBox(get_preset("tiny"))
+    load_nanotrack_head(head, pth)
+    load_nanotrack_head(box.branch, pth)
+    with torch.no_grad():
+        dist = head.eval()(feat_z, feat_x)[1][0].double()  # (4, 15, 15): left, top, right, bottom
+        maps = box.eval()(feat_z, feat_x)[0].double()  # (4, 16, 16): w, h, then the centre's offset
+    points = (torch.arange(15, dtype=torch.float64) - 7) * 16 + 128
+    for row, col in ((7, 7), (3, 10), (12, 5)):
+        cells = [(r, c) for r in (row - 1, row) for c in (col - 1, col)]
+        x1 = np.mean([points[c] - dist[0, r, c] for r, c in cells])
+        y1 = np.mean([points[r] - dist[1, r, c] for r, c in cells])
+        x2 = np.mean([points[c] + dist[2, r, c] for r, c in cells])
+        y2 = np.mean([points[r] + dist[3, r, c] for r, c in cells])
+        want = torch.tensor([(x2 - x1) / 256, (y2 - y1) / 256, (x1 + x2) / 32 - col, (y1 + y2) / 32 - row])
+        torch.testing.assert_close(maps[:, row, col], want.double(), atol=1e-4, rtol=0)
+    w, h = maps[0, 7:9, 7:9].mean().item() * 256, maps[1, 7:9, 7:9].mean().item() * 256
+    assert 20 < w < 200 and 20 < h < 200, "the boat fills part of the crop's middle, not nothing or all of it"
+
+
+def test_training_loads_the_box_branch_after_the_stem(pth, stem_maps) -> None:
+    """``--box ban --box-weights``: the box half of upstream's head, through the stem's projection; refused for a
+    model without the ban box.
+    """
+    from mambatrack_ros.training.cli import _initial_model
+    from mambatrack_ros.training.runtime import TrainConfig
+
+    _, feat_z, feat_x = stem_maps
+    model = _initial_model(TrainConfig(preset="tiny", box="ban", stem_weights=str(pth), box_weights=str(pth)), None,
+                           torch.device("cpu")).eval()
+    reference = BoxBranch()
+    load_nanotrack_head(reference, pth)
+    neck = model.backbone.stem.neck
+    with torch.no_grad():
+        want = reference.eval().box_tower(feat_z, feat_x)
+        got = model.box.branch.box_tower(neck(feat_z), neck(feat_x))
+    torch.testing.assert_close(got, want, atol=1e-3 * float(want.abs().max()), rtol=0)
+    with pytest.raises(ValueError, match="has box 'center', without ban"):
+        _initial_model(TrainConfig(preset="tiny", box_weights=str(pth)), None, torch.device("cpu"))
+
+
+def test_presets_name_the_box() -> None:
+    ban = build_model(get_preset("tiny").replace(box="ban"))
+    assert isinstance(ban.box, BanBox) and not hasattr(ban.head, "size"), "box: ban has no size tower to run"
+    centre = build_model(get_preset("tiny"))
+    assert centre.box is None and hasattr(centre.head, "size")
+    with pytest.raises(ValueError, match="box='ban' reads NanoTrack v3's head"):
+        get_preset("paper").replace(box="ban")
+    both = build_model(get_preset("tiny").replace(box="center+ban"))
+    assert isinstance(both.box, BanBox) and hasattr(both.head, "size")
+    with pytest.raises(ValueError, match=r"use one of center, ban, center\+ban"):
+        get_preset("tiny").replace(box="corner")

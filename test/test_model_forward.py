@@ -10,7 +10,7 @@ from mambatrack_ros.model.cmm import CrossModalMamba
 def model():
     torch.manual_seed(0)
     config = get_preset("tiny").replace(depth=2, lm_layers=1, template_size=32, search_size=64, match="pixelwise",
-                                        mlle_num_blocks=(1, 1, 1))  # every enhancer level has an IFSSM
+                                        box="center", mlle_num_blocks=(1, 1, 1))  # every enhancer level has an IFSSM
     return build_model(config)
 
 
@@ -109,7 +109,7 @@ def test_one_optimiser_step_lowers_the_loss(model):
 def test_info_counts_scans_analytically_and_dense_ops_on_meta(capsys):
     from mambatrack_ros.model.info import SCAN_FLOPS_PER_UPDATE, count_flops, main
 
-    cfg = get_preset("tiny").replace(depth=2, template_size=32, search_size=64, match="pixelwise")
+    cfg = get_preset("tiny").replace(depth=2, template_size=32, search_size=64, match="pixelwise", box="center")
     with torch.device("meta"):
         meta_model = build_model(cfg).eval()
     template = torch.rand(1, 3, 32, 32, device="meta")

@@ -24,17 +24,24 @@ def crops() -> tuple[torch.Tensor, torch.Tensor]:
     return torch.nn.functional.interpolate(search, size=128, mode="area"), search
 
 
-@pytest.mark.parametrize("preset", ["tiny", "paper"])
-def test_swapped_parts_match_torch(preset: str, crops, tmp_path) -> None:
+def expected_parts(model) -> list[str]:
+    """What ``use_onnxruntime`` swaps in a model of this layout, in its order."""
+    towers = ["head.offset", "head.size"] if "center" in model.config.box_parts else []
+    return ["backbone.stem", "head.ctr", *towers, *(["box"] if model.box is not None else []),
+            *(["backbone.ban"] if model.backbone.ban is not None else [])]
+
+
+@pytest.mark.parametrize("preset,box", [("tiny", "center"), ("tiny", "ban"), ("tiny", "center+ban"),
+                                        ("paper", "center")])
+def test_swapped_parts_match_torch(preset: str, box: str, crops, tmp_path) -> None:
     torch.manual_seed(0)
     path = tmp_path / "w.pt"
-    model = build_model(get_preset(preset))
+    model = build_model(get_preset(preset).replace(box=box))
     if model.backbone.ban is not None:  # its projection starts at zero: make its output count
         torch.nn.init.normal_(model.backbone.ban.proj.weight, std=0.05)
     save_checkpoint(path, model)
     reference, swapped = load_checkpoint(path).eval(), load_checkpoint(path).eval()
-    parts = ["backbone.stem", "head.ctr", "head.offset", "head.size"]
-    assert use_onnxruntime(swapped) == parts + (["backbone.ban"] if model.backbone.ban is not None else [])
+    assert use_onnxruntime(swapped) == expected_parts(model)
     assert isinstance(swapped.backbone.stem, OnnxPart)
     template, search = crops
     with torch.inference_mode():  # batch 2 and both crop sizes go through the one dynamic graph
@@ -127,8 +134,9 @@ def test_a_broken_cached_graph_is_exported_again(monkeypatch, tmp_path, caplog) 
     exported = _count_exports(monkeypatch)
     torch.manual_seed(4)  # the same weights, so the same keys
     with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_parts"):
-        swapped = use_onnxruntime(build_model(get_preset("tiny")).eval())
-    assert len(exported) == len(swapped) == 5
+        model = build_model(get_preset("tiny")).eval()
+        swapped = use_onnxruntime(model)
+    assert len(exported) == len(swapped) == len(expected_parts(model))
     assert "the cached ONNX graph does not load" in caplog.text
 
 

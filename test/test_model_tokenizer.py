@@ -32,9 +32,13 @@ def test_byte_tokenizer_and_its_vocab_check():
         make_tokenizer("byte", vocab_size=100)
 
 
+# small crops: no 8x8 template map for the ban aid or box branch
+SMALL_TINY = get_preset("tiny").replace(depth=1, template_size=32, search_size=64, match="pixelwise", box="center")
+
+
 def test_prompt_feature_depends_on_text_and_batches_match_single():
     torch.manual_seed(0)
-    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64, match="pixelwise")).eval()
+    model = build_model(SMALL_TINY).eval()
     with torch.no_grad():
         car = model.encode_prompt("a white car on the road")
         person = model.encode_prompt("person")
@@ -48,6 +52,6 @@ def test_prompt_feature_depends_on_text_and_batches_match_single():
 
 
 def test_out_of_range_token_ids_are_refused():
-    model = build_model(get_preset("tiny").replace(depth=1, template_size=32, search_size=64, match="pixelwise"))
+    model = build_model(SMALL_TINY)
     with pytest.raises(ValueError, match="token_ids out of range"):
         model.encode_text(torch.tensor([[5, 300]]))

@@ -110,7 +110,7 @@ def test_vim_s_loads_middle_cls_layout_and_interpolates_pos_embed(tmp_path):
 def test_vim_wrong_width_lists_mismatched_keys(tmp_path):
     path = tmp_path / "vim.pth"
     torch.save({"model": _vim_s_state(1, 0.0)}, path)
-    encoder = build_encoder(get_preset("tiny").replace(depth=1, stem="patch", match="none"))
+    encoder = build_encoder(get_preset("tiny").replace(depth=1, stem="patch", match="none", box="center"))
     with pytest.raises(CheckpointError) as info:
         load_vim_weights(encoder, path)
     assert "shape mismatch" in str(info.value)
@@ -120,7 +120,8 @@ def test_vim_wrong_width_lists_mismatched_keys(tmp_path):
 
 
 def _small_tiny():
-    return get_preset("tiny").replace(depth=1, lm_layers=1, template_size=32, search_size=64, match="pixelwise")
+    return get_preset("tiny").replace(depth=1, lm_layers=1, template_size=32, search_size=64, match="pixelwise",
+                                      box="center")
 
 
 @pytest.mark.parametrize("half", [False, True])

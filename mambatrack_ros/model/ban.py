@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .presets import ModelConfig
 from .stems import NANOTRACK_V3_CHANNELS, RunningStatsBatchNorm, upstream_state
 from .weights_io import CheckpointError, load_into
 
@@ -101,30 +102,44 @@ def _tower(channels: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-class BanHead(RunningStatsBatchNorm):
-    """NanoTrack v3's head: (template 8x8, search 16x16 backbone maps) -> towers, logits, box distances (15x15).
+class BoxBranch(RunningStatsBatchNorm):
+    """The box half of NanoTrack v3's head: (template 8x8, search 16x16 maps) -> its box tower (B, C, 15, 15).
 
     Its BatchNorms keep upstream's running statistics, as the stem's do.
     """
+
+    CORRELATIONS: tuple[str, ...] = ("corr_dw_reg", "corr_pw_reg")  # the modules that read the backbone maps
 
     def __init__(self, channels: int = NANOTRACK_V3_CHANNELS) -> None:
         super().__init__()
         self.corr_dw_reg = DepthwiseCorrelation(channels)
         self.corr_pw_reg = PixelwiseCorrelation(channels)
+        self.bbox_tower = _tower(channels)
+        self.bbox_pred = nn.Sequential(nn.Conv2d(channels, 4, 1))
+        self.down_reg = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
+
+    def box_tower(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        reg = self.down_reg(torch.cat([self.corr_pw_reg(feat_z, feat_x), self.corr_dw_reg(feat_z, feat_x)], 1))
+        return self.bbox_tower(reg)
+
+
+class BanHead(BoxBranch):
+    """NanoTrack v3's head: (template 8x8, search 16x16 backbone maps) -> towers, logits, box distances (15x15)."""
+
+    CORRELATIONS = BoxBranch.CORRELATIONS + ("corr_dw_cls", "corr_pw_cls")
+
+    def __init__(self, channels: int = NANOTRACK_V3_CHANNELS) -> None:
+        super().__init__(channels)
         self.corr_dw_cls = DepthwiseCorrelation(channels)
         self.corr_pw_cls = PixelwiseCorrelation(channels)
         self.cls_tower = _tower(channels)
-        self.bbox_tower = _tower(channels)
         self.cls_logits = nn.Sequential(nn.Conv2d(channels, 2, 1))
-        self.bbox_pred = nn.Sequential(nn.Conv2d(channels, 4, 1))
-        self.down_reg = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
         self.down_cls = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
 
     def towers(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
         """The classification and box towers' output maps (B, C, 15, 15)."""
         cls = self.down_cls(torch.cat([self.corr_pw_cls(feat_z, feat_x), self.corr_dw_cls(feat_z, feat_x)], 1))
-        reg = self.down_reg(torch.cat([self.corr_pw_reg(feat_z, feat_x), self.corr_dw_reg(feat_z, feat_x)], 1))
-        return self.cls_tower(cls), self.bbox_tower(reg)
+        return self.cls_tower(cls), self.box_tower(feat_z, feat_x)
 
     def forward(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
         """Upstream's outputs: logits (B, 2, 15, 15) (background, foreground) and exp'd box distances (B, 4, ...)."""
@@ -132,12 +147,45 @@ class BanHead(RunningStatsBatchNorm):
         return self.cls_logits(cls), torch.exp(self.bbox_pred(reg))
 
 
-class BanMatch(nn.Module):
-    """``BanHead`` on the stem maps -> a (B, Hx * Wx, dim) offset for the search tokens (zero at the start).
-
-    The head's 15x15 grid lies between the 16x16 tokens (its cells are centred on the tokens' corners), so
-    each token takes the mean of the up to four cells around it.
+def _on_tokens(maps: Tensor) -> Tensor:
+    """The head's 15x15 grid lies between the 16x16 tokens (its cells are centred on the tokens' corners): each
+    token takes the mean of the up to four cells around it.
     """
+    return F.avg_pool2d(F.pad(maps, (1, 1, 1, 1), mode="replicate"), 2, stride=1)
+
+
+class BanBox(nn.Module):
+    """NanoTrack v3's box regression on the stem maps, as the centre head's size and offset maps (``box: ban``).
+
+    Why: the centre head's size tower, trained here on 15 real sequences, gives boxes near the training targets'
+    shapes; upstream's box branch was trained on millions of pairs. Each cell's box (its point minus / plus the
+    four distances, as upstream decodes it) is averaged onto the tokens corner by corner, then written as the
+    size (normalised to the crop) and the offset of its centre from the token, so the tracker and the losses read
+    it as they read the centre head's. One (B, 4, S, S) tensor out: size then offset, one ONNX output.
+    """
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.branch = BoxBranch()
+        self.search_size, self.feat_size = config.search_size, config.feat_size
+        cells = self.feat_size - 1
+        points = (torch.arange(cells, dtype=torch.float32) - cells // 2) * config.stride + config.search_size / 2
+        self.register_buffer("points", torch.stack(torch.meshgrid(points, points, indexing="xy"))[None],
+                             persistent=False)  # (1, 2, 15, 15): x, y of each cell in crop pixels
+        tokens = torch.arange(self.feat_size, dtype=torch.float32)
+        self.register_buffer("tokens", torch.stack(torch.meshgrid(tokens, tokens, indexing="xy"))[None],
+                             persistent=False)
+
+    def forward(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        dist = torch.exp(self.branch.bbox_pred(self.branch.box_tower(feat_z, feat_x)))
+        corners = _on_tokens(torch.cat([self.points - dist[:, :2], self.points + dist[:, 2:]], 1) / self.search_size)
+        size = (corners[:, 2:] - corners[:, :2]).clamp(1e-4, 1.0)
+        offset = 0.5 * (corners[:, :2] + corners[:, 2:]) * self.feat_size - self.tokens
+        return torch.cat([size, offset], 1)
+
+
+class BanMatch(nn.Module):
+    """``BanHead`` on the stem maps -> a (B, Hx * Wx, dim) offset for the search tokens (zero at the start)."""
 
     def __init__(self, dim: int) -> None:
         super().__init__()
@@ -150,12 +198,12 @@ class BanMatch(nn.Module):
         cls, reg = self.head.towers(feat_z, feat_x)
         logits = self.head.cls_logits(cls)
         maps = torch.cat([cls, reg, logits[:, 1:] - logits[:, :1], self.head.bbox_pred(reg)], dim=1)
-        on_tokens = F.avg_pool2d(F.pad(maps, (1, 1, 1, 1), mode="replicate"), 2, stride=1)
-        return self.proj(on_tokens.flatten(2).transpose(1, 2))
+        return self.proj(_on_tokens(maps).flatten(2).transpose(1, 2))
 
 
-def load_nanotrack_head(match: BanMatch, path: str | Path, neck: nn.Sequential | None = None) -> None:
-    """Copy NanoTrack v3's ``ban_head.*`` (``nanotrackv3.pth``) into ``match.head``.
+def load_nanotrack_head(head: BoxBranch, path: str | Path, neck: nn.Sequential | None = None) -> None:
+    """Copy NanoTrack v3's ``ban_head.*`` (``nanotrackv3.pth``) into ``head``: a whole ``BanHead`` (the ``ban``
+    aid's) or the ``BoxBranch`` of ``box: ban``, which takes the box half.
 
     Upstream's head reads the backbone's output; ours reads the stem's, which has a learned 1x1 conv + BN
     (``neck``) after the backbone. Given that ``neck``, its inverse is folded into the head's first 1x1
@@ -165,12 +213,14 @@ def load_nanotrack_head(match: BanMatch, path: str | Path, neck: nn.Sequential |
               if key.startswith("ban_head.")}
     if not mapped:
         raise CheckpointError(f"{path}: no 'ban_head.*' keys; is this a NanoTrack v3 state dict?")
-    load_into(match.head, mapped, path, "NanoTrack v3 head into the ban matching aid")
+    if not isinstance(head, BanHead):
+        mapped = {key: value for key, value in mapped.items() if key.split(".")[0] in dict(head.named_children())}
+    load_into(head, mapped, path, f"NanoTrack v3 head into {type(head).__name__}")
     if neck is not None:
-        _fold_inverse(match.head, neck)
+        _fold_inverse(head, neck)
 
 
-def _fold_inverse(head: BanHead, neck: nn.Sequential) -> None:
+def _fold_inverse(head: BoxBranch, neck: nn.Sequential) -> None:
     """Make every 1x1 conv that reads the backbone map read ``neck(map)`` instead: W' = W A^-1, b' = b - W' c."""
     conv, bn = neck[0], neck[1]
     scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
@@ -178,7 +228,7 @@ def _fold_inverse(head: BanHead, neck: nn.Sequential) -> None:
     c = bn.bias - scale * bn.running_mean + (scale * conv.bias if conv.bias is not None else 0.0)
     a_inv = torch.linalg.inv(a.double())
     with torch.no_grad():
-        for name in ("corr_dw_reg", "corr_pw_reg", "corr_dw_cls", "corr_pw_cls"):
+        for name in head.CORRELATIONS:
             for part in ("conv_kernel", "conv_search"):
                 first = getattr(getattr(head, name), part)[0]
                 weight = first.weight[:, :, 0, 0].double() @ a_inv

@@ -23,7 +23,8 @@ def _tower(cin: int, channels: int, cout: int) -> nn.Sequential:
 
 class CenterPredictor(nn.Module):
     """Score, offset and size maps from the search features; sizes from the config's ``embed_dim`` (input
-    channels), ``head_channels`` and ``feat_size``.
+    channels), ``head_channels`` and ``feat_size``. With ``box: ban`` the size and offset maps come from
+    ``ban.BanBox`` instead, and the head has its score tower only.
     """
 
     def __init__(self, config: ModelConfig) -> None:
@@ -31,17 +32,20 @@ class CenterPredictor(nn.Module):
         inplanes, channels = config.embed_dim, config.head_channels
         self.feat_size = config.feat_size
         self.ctr = _tower(inplanes, channels, 1)
-        self.offset = _tower(inplanes, channels, 2)
-        self.size = _tower(inplanes, channels, 2)
+        if "center" in config.box_parts:
+            self.offset = _tower(inplanes, channels, 2)
+            self.size = _tower(inplanes, channels, 2)
         for p in self.parameters():
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
-    def forward(self, feat: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """The maps of ``feat`` (B, C, S, S): score (sigmoid, clamped 1e-4), size (sigmoid), offset (raw)."""
-        score = self.ctr(feat).sigmoid().clamp(1e-4, 1 - 1e-4)
-        size = self.size(feat).sigmoid().clamp(1e-4, 1 - 1e-4)
-        return score, size, self.offset(feat)
+    def forward(self, feat: Tensor) -> Tensor:
+        """The score map of ``feat`` (B, C, S, S): sigmoid, clamped 1e-4."""
+        return self.ctr(feat).sigmoid().clamp(1e-4, 1 - 1e-4)
+
+    def box_maps(self, feat: Tensor) -> tuple[Tensor, Tensor]:
+        """Size (sigmoid, clamped 1e-4) and offset (raw) maps of ``feat``; not with ``box: ban``."""
+        return self.size(feat).sigmoid().clamp(1e-4, 1 - 1e-4), self.offset(feat)
 
     def cal_bbox(self, score: Tensor, size: Tensor, offset: Tensor) -> Tensor:
         """Box (cx, cy, w, h) normalised to the search crop, at the score map's argmax (OSTrack `cal_bbox`)."""

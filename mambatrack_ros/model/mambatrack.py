@@ -11,6 +11,7 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
+from .ban import BanBox
 from .cmm import CrossModalMamba
 from .head import CenterPredictor
 from .language import LanguageEncoder
@@ -31,7 +32,7 @@ class MambaTrack(nn.Module):
     """
 
     def __init__(self, config: ModelConfig, mlle: MLLE, backbone: VisionMambaEncoder, language: LanguageEncoder,
-                 cmm: CrossModalMamba, head: CenterPredictor) -> None:
+                 cmm: CrossModalMamba, head: CenterPredictor, box: BanBox | None = None) -> None:
         super().__init__()
         self.config = config
         self.tokenizer = make_tokenizer(config.tokenizer, config.tokenizer_path, config.lm_vocab)
@@ -41,6 +42,7 @@ class MambaTrack(nn.Module):
         self.language = language
         self.cmm = cmm
         self.head = head
+        self.box = box  # ``box: ban`` (or ``center+ban``): the size and offset maps (or half of them); None: the head's
 
     # language ------------------------------------------------------------------------------------------
     def tokenize(self, prompts: list[str], device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
@@ -101,12 +103,28 @@ class MambaTrack(nn.Module):
         """``forward`` with the template's stem features (``template_features``) given instead of its crop."""
         cfg = self.config
         _check_crop("search", search, cfg.search_size)
-        tokens = self.backbone(template_feat, search)
+        search_feat = self.backbone.stem(search)
+        tokens = self.backbone.tokens(template_feat, search_feat)
         n_z = cfg.num_template_tokens
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
         feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
-        score, size, offset = self.head(feat)
+        return self.maps(feat, template_feat, search_feat)
+
+    def maps(self, feat: Tensor, template_feat: Tensor, search_feat: Tensor) -> dict[str, Tensor]:
+        """``track``'s output from the fused search features (B, C, S, S): the centre head's score map, the size
+        and offset maps of ``box`` (the centre head's, the ``ban`` box branch's on the stem maps, or both fused) and the
+        box at the score's peak.
+        """
+        score = self.head(feat)
+        parts = self.config.box_parts
+        if self.box is None:
+            size, offset = self.head.box_maps(feat)
+        else:
+            size, offset = self.box(template_feat, search_feat).split(2, dim=1)
+            if "center" in parts:
+                head_size, head_offset = self.head.box_maps(feat)
+                size, offset = (size * head_size).sqrt(), 0.5 * (offset + head_offset)
         return {"score_map": score, "size_map": size, "offset_map": offset,
                 "pred_boxes": self.head.cal_bbox(score, size, offset)}
 
@@ -119,7 +137,8 @@ def _check_crop(name: str, img: Tensor, size: int) -> None:
 def build_model(config: ModelConfig) -> MambaTrack:
     """The parts ``config`` names, freshly initialised (pretrained weights are loaded afterwards)."""
     return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config), language=LanguageEncoder(config),
-                      cmm=CrossModalMamba(config), head=CenterPredictor(config))
+                      cmm=CrossModalMamba(config), head=CenterPredictor(config),
+                      box=BanBox(config) if "ban" in config.box_parts else None)
 
 
 def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:

@@ -3,8 +3,8 @@
 Why: at batch 1, eager PyTorch spends most of a small convolutional network's time between its ops, and
 onnxruntime runs the same graph 3-4 times faster (the NanoTrack v3 stem on a 256 crop: 5.7 against 21.5 ms
 on this loaded 2-core machine). Only the parts without a selective scan are exported: the visual stem, the
-``ban`` matching aid and the centre head's three towers. The Mamba layers stay in torch with the compiled scan
-kernel.
+``ban`` matching aid, the centre head's towers and the ``ban`` box branch. The Mamba layers stay in torch with the
+compiled scan kernel.
 
 The graphs are exported from the weights just loaded, when the tracker loads its checkpoint, so nothing has to
 be kept in step with the ``.pt`` file; ``onnx_cache`` keeps them between runs under a key of those weights and
@@ -98,11 +98,15 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     start = time.perf_counter()
     cfg, threads = model.config, torch.get_num_threads()
     feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
-    parts = {"backbone.stem": (torch.zeros(1, 3, cfg.search_size, cfg.search_size),),
-             "head.ctr": (feat,), "head.offset": (feat,), "head.size": (feat,)}
+    side = cfg.template_size // cfg.stride
+    template = torch.zeros(1, cfg.embed_dim, side, side)
+    parts = {"backbone.stem": (torch.zeros(1, 3, cfg.search_size, cfg.search_size),), "head.ctr": (feat,)}
+    if "center" in cfg.box_parts:
+        parts.update({"head.offset": (feat,), "head.size": (feat,)})
+    if model.box is not None:
+        parts["box"] = (template, feat)
     if model.backbone.ban is not None:
-        side = cfg.template_size // cfg.stride
-        parts["backbone.ban"] = (torch.zeros(1, cfg.embed_dim, side, side), feat)
+        parts["backbone.ban"] = (template, feat)
     swapped, cached = [], 0
     for name, example in parts.items():
         parent_name, _, attr = name.rpartition(".")

@@ -10,6 +10,7 @@ from typing import Any
 
 STEMS = ("patch", "nanotrack_v3")
 MATCHES = ("none", "pixelwise", "ban", "pixelwise+ban")
+BOXES = ("center", "ban", "center+ban")
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,10 @@ class ModelConfig:
     # v3's pretrained head's maps added to them; nanotrack_v3 stem only) or "pixelwise+ban" (both)
     stem: str = "patch"
     match: str = "none"
+    # box: "center" (the centre head's size and offset towers, OSTrack's), "ban" (NanoTrack v3's pretrained box
+    # branch on the stem maps gives the size and offset maps; nanotrack_v3 stem only) or "center+ban" (both: the
+    # geometric mean of their sizes, the mean of their offsets). The score map is the centre head's in each.
+    box: str = "center"
     # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
     embed_dim: int = 384
     depth: int = 24
@@ -75,12 +80,15 @@ class ModelConfig:
                              f"embed_dim={self.embed_dim}, stride={self.stride}")
         if self.match not in MATCHES:
             raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
-        if "ban" in self.match_aids and self.stem != "nanotrack_v3":
-            raise ValueError(f"ModelConfig.match={self.match!r} reads NanoTrack v3's head, which needs the "
-                             f"nanotrack_v3 stem, not {self.stem!r}")
-        if "ban" in self.match_aids and self.template_size // self.stride != 8:
-            raise ValueError(f"ModelConfig.match={self.match!r}: NanoTrack v3's head correlates an 8x8 template "
-                             f"map, got template_size={self.template_size} at stride {self.stride}")
+        if self.box not in BOXES:
+            raise ValueError(f"ModelConfig.box={self.box!r}: use one of {', '.join(BOXES)}")
+        for field_, reads_ban in (("match", "ban" in self.match_aids), ("box", "ban" in self.box_parts)):
+            if reads_ban and self.stem != "nanotrack_v3":
+                raise ValueError(f"ModelConfig.{field_}={getattr(self, field_)!r} reads NanoTrack v3's head, which "
+                                 f"needs the nanotrack_v3 stem, not {self.stem!r}")
+            if reads_ban and self.template_size // self.stride != 8:
+                raise ValueError(f"ModelConfig.{field_}={getattr(self, field_)!r}: NanoTrack v3's head correlates "
+                                 f"an 8x8 template map, got template_size={self.template_size} at stride {self.stride}")
         if not isinstance(self.mlle_scale, int) or isinstance(self.mlle_scale, bool) or self.mlle_scale < 1:
             raise ValueError(f"ModelConfig.mlle_scale={self.mlle_scale!r} must be an integer >= 1 "
                              "(1: full resolution)")
@@ -96,6 +104,11 @@ class ModelConfig:
     def match_aids(self) -> tuple[str, ...]:
         """The matching aids ``match`` names: ``()``, ``("pixelwise",)``, ``("ban",)`` or both."""
         return tuple(aid for aid in self.match.split("+") if aid != "none")
+
+    @property
+    def box_parts(self) -> tuple[str, ...]:
+        """The parts ``box`` names: ``("center",)``, ``("ban",)`` or both."""
+        return tuple(self.box.split("+"))
 
     @property
     def num_template_tokens(self) -> int:

@@ -67,7 +67,10 @@ class VisionMambaEncoder(nn.Module):
         """``feat_z``: the template's stem features (``stem(template)``, computed once per track); ``search``:
         the RGB crop in [0, 1] (the stem normalises it as it needs).
         """
-        feat_x = self.stem(search)
+        return self.tokens(feat_z, self.stem(search))
+
+    def tokens(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        """``forward`` with the search crop's stem features given, for a caller that reads them too."""
         z = feat_z.flatten(2).transpose(1, 2) + self.pos_embed_z
         x = feat_x.flatten(2).transpose(1, 2) + self.pos_embed_x
         if self.match is not None:
