@@ -32,7 +32,7 @@ def train_as_upstream(v3_weights, stat: str, distill_weight: float, response_wei
     """
     model = small_model()
     load_nanotrack_stem(model.backbone.stem, v3_weights)
-    load_nanotrack_head(model.backbone.ban, v3_weights, model.backbone.stem.neck)
+    load_nanotrack_head(model.backbone.ban.head, v3_weights, model.backbone.stem.neck)
     distill = StemDistillation(v3_weights, model.config.embed_dim, response=response_weight > 0)
     objective = TrackerObjective(model, distill=distill, distill_weight=distill_weight,
                                  response_weight=response_weight)

@@ -25,7 +25,7 @@ from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, param_groups, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
 from mambatrack_ros.training.sources import Clip, ClipSource
-from mambatrack_ros.training.tracker_stage import TrackerObjective
+from mambatrack_ros.training.tracker_stage import TrackerObjective, train_only
 from mambatrack_ros.training.validation import load_val_clips, validate_sets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -121,6 +121,24 @@ def test_a_few_steps_lower_the_loss():
     batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
     losses = optimise(TrackerObjective(small_model()), batch, steps=6, lr=2e-3)
     assert losses[-1] < 0.8 * losses[0], f"loss did not go down: {losses}"
+
+
+def test_train_only_changes_the_named_part_alone():
+    """``--train-only box``: the box branch learns, the rest (its BatchNorm statistics too) stays as it was."""
+    torch.manual_seed(0)
+    model = build_model(get_preset("tiny").replace(**SMALL, box="ban"))
+    train_only(model, ["box"])
+    model.train()  # as the training loop does
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
+    optimise(TrackerObjective(model), batch, steps=2, lr=2e-3)
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("box.") for k in changed), sorted(changed)[:5]
+    assert not any(k.endswith("running_mean") for k in changed), "upstream's statistics are kept"
+    assert next(iter(param_groups(model, TrainConfig(stem_lr_mult=0.5))))["name"].startswith("stem"), \
+        "the box branch is a pretrained part, at the stem's rate"
+    with pytest.raises(ValueError, match="boxes not a part of this model"):
+        train_only(small_model(), ["boxes"])
 
 
 def test_backbone_gets_the_lower_learning_rate():

@@ -23,7 +23,7 @@ from mambatrack_ros.model.checkpoint import (
     save_checkpoint,
 )
 from mambatrack_ros.model.mambatrack import build_model
-from mambatrack_ros.model.presets import get_preset
+from mambatrack_ros.model.presets import BOXES, get_preset
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
@@ -32,7 +32,7 @@ from mambatrack_ros.training.distill import StemDistillation
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
-from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, stem_schedule
+from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, stem_schedule, train_only
 from mambatrack_ros.types import ENHANCE_MODES
 
 log = logging.getLogger("mambatrack_ros.training")
@@ -94,6 +94,14 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--ban-weights", default="", metavar="PTH",
                      help="nanotrackv3.pth: load its head into the ban matching aid (match pixelwise+ban or ban), "
                           "read through the stem's own 1x1 projection")
+    trk.add_argument("--box", default="", choices=("", *BOXES),
+                     help="the box part instead of the preset's: center (the centre head's towers), ban (NanoTrack "
+                          "v3's box branch on the stem maps) or center+ban (both, fused)")
+    trk.add_argument("--box-weights", default="", metavar="PTH",
+                     help="nanotrackv3.pth: load its box branch into the ban box part (--box ban or center+ban), "
+                          "read through the stem's own 1x1 projection")
+    trk.add_argument("--train-only", default="", metavar="PARTS",
+                     help="comma-separated model parts that train (e.g. box); everything else stays frozen")
     trk.add_argument("--stem-freeze-steps", type=int, default=0, help="steps with the stem frozen at the start")
     trk.add_argument("--stem-lr-mult", type=float, default=TrainConfig().stem_lr_mult,
                      help="the stem's lr factor once it trains")
@@ -140,17 +148,20 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        distill=getattr(args, "distill", ""), distill_weight=getattr(args, "distill_weight", 1.0),
                        distill_response_weight=getattr(args, "distill_response_weight", 0.0),
                        stem_weights=getattr(args, "stem_weights", ""), ban_weights=getattr(args, "ban_weights", ""),
+                       box=getattr(args, "box", ""), box_weights=getattr(args, "box_weights", ""),
+                       train_only=getattr(args, "train_only", ""),
                        stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
                        stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every)
 
 
 def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
     """The resumed model, or the preset built fresh, warm-started from --init and given the --stem-weights, then
-    the --ban-weights (which read the stem's projection, so they come last).
+    the --ban-weights and --box-weights (which read the stem's projection, so they come last).
     """
     if resumed is not None:
         return resumed
-    model = build_model(get_preset(cfg.preset))
+    config = get_preset(cfg.preset)
+    model = build_model(config.replace(box=cfg.box) if cfg.box else config)
     if cfg.init:
         load_matching(model, cfg.init)
     if cfg.stem_weights:
@@ -161,7 +172,11 @@ def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.de
     if cfg.ban_weights:
         if model.backbone.ban is None:
             raise ValueError(f"--ban-weights: preset {cfg.preset!r} has match {model.config.match!r}, without ban")
-        load_nanotrack_head(model.backbone.ban, cfg.ban_weights, model.backbone.stem.neck)
+        load_nanotrack_head(model.backbone.ban.head, cfg.ban_weights, model.backbone.stem.neck)
+    if cfg.box_weights:
+        if model.box is None:
+            raise ValueError(f"--box-weights: the model has box {model.config.box!r}, without ban (give --box ban)")
+        load_nanotrack_head(model.box.branch, cfg.box_weights, model.backbone.stem.neck)
     return model.to(device)
 
 
@@ -218,6 +233,8 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
         model = _initial_model(cfg, resumed, d.device)
         model.requires_grad_(True)
         freeze_for_stage2(model)
+        if cfg.train_only:
+            train_only(model, cfg.train_only.split(","))
         validate = (lambda m: validate_sets(m, val_sets, args.val_frames, val_cfg)) if val_sets else None
         if cfg.distill_response_weight > 0 and not cfg.distill:
             raise ValueError("--distill-response-weight needs --distill (the teacher's weights)")

@@ -41,7 +41,7 @@ class StemDistillation(nn.Module):
         self._head: list[BanHead] = []
         if response:  # upstream's head on upstream's backbone: nothing folded in
             match = BanMatch(NANOTRACK_V3_CHANNELS)
-            load_nanotrack_head(match, teacher_weights)
+            load_nanotrack_head(match.head, teacher_weights)
             self._head.append(match.head.eval().requires_grad_(False))
         self.proj = (nn.Identity() if student_dim == NANOTRACK_V3_CHANNELS
                      else nn.Conv2d(student_dim, NANOTRACK_V3_CHANNELS, 1))

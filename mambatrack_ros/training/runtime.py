@@ -63,6 +63,9 @@ class TrainConfig:
     distill_response_weight: float = 0.0  # stage 2: the ban aid's response pulled to the teacher's (0 = off)
     stem_weights: str = ""  # nanotrackv3.pth: the pretrained stem of a model built fresh or from --init
     ban_weights: str = ""  # nanotrackv3.pth: the pretrained head of the ban matching aid (after the stem's)
+    box: str = ""  # the model's box part (ModelConfig.box: center, ban, center+ban); "" = the preset's
+    box_weights: str = ""  # nanotrackv3.pth: the pretrained box branch of `box: ban` (after the stem's)
+    train_only: str = ""  # comma-separated model parts (e.g. "box"): everything else frozen ("" = all train)
     stem_freeze_steps: int = 0  # steps with the pretrained stem frozen
     stem_lr_mult: float = 0.1  # the stem's lr factor once it trains (NanoTrack: 0.1 for its backbone)
     val_every: int = 0  # steps between validations (0: only at the end)
@@ -101,13 +104,13 @@ def teardown_distributed() -> None:
         dist.destroy_process_group()
 
 
-PRETRAINED_PARTS = (".backbone.stem.", ".backbone.ban.head.")
+PRETRAINED_PARTS = (".backbone.stem.", ".backbone.ban.head.", ".box.branch.")
 
 
 def param_groups(model: nn.Module, cfg: TrainConfig, scheduled: tuple[str, ...] = ()) -> list[dict]:
-    """AdamW groups: the pretrained parts (the visual stem, the ban aid's NanoTrack head) at `lr * stem_lr_mult`,
-    the rest of the backbone at `lr * backbone_lr_mult`; no weight decay on norms, biases, A_log and D (Mamba's
-    convention).
+    """AdamW groups: the pretrained parts (the visual stem, the ban aid's NanoTrack head, the box branch) at
+    `lr * stem_lr_mult`, the rest of the backbone at `lr * backbone_lr_mult`; no weight decay on norms, biases,
+    A_log and D (Mamba's convention).
 
     Frozen parameters are left out, except those under a `scheduled` prefix: a stage unfreezes them later
     (`Stage.at_step`), and AdamW skips a parameter while it has no gradient.

@@ -26,6 +26,27 @@ def freeze_for_stage2(model: MambaTrack) -> None:
         model.language.requires_grad_(False)
 
 
+def train_only(model: MambaTrack, parts: list[str]) -> None:
+    """Freeze everything but the named children of ``model`` (e.g. ``box``), so a new part learns on a
+    validated network without changing it: the frozen parts' BatchNorms keep their statistics in training too.
+    """
+    children = dict(model.named_children())
+    unknown = sorted(set(parts) - set(children))
+    if unknown:
+        raise ValueError(f"--train-only: {', '.join(unknown)} not a part of this model (parts: {', '.join(children)})")
+    for name, child in children.items():
+        if name in parts:
+            continue
+        child.requires_grad_(False)
+        for module in child.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.register_forward_pre_hook(_in_eval)
+
+
+def _in_eval(module: nn.Module, args: tuple) -> None:
+    module.training = False
+
+
 def stem_schedule(model: MambaTrack, freeze_steps: int):
     """A per-step hook: the pretrained stem is frozen for the first ``freeze_steps`` steps (the new layers
     learn to read it first, as NanoTrack froze its backbone for 10 of 50 epochs), then trained.
