@@ -11,6 +11,8 @@ from __future__ import annotations
 import random
 import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -126,3 +128,25 @@ def test_bad_command_line_gets_one_line_and_rc_2(tmp_path, args, text):
     lines = [line for line in proc.log_text().splitlines() if line.strip()]
     assert any(text in line for line in lines), lines
     assert "Traceback" not in proc.log_text() and len(lines) == 1, lines
+
+
+HELD_SIGNAL = """
+import os, signal, time
+from mambatrack_ros.node.__main__ import Interrupted, StopSignal
+stop = StopSignal()
+try:
+    with stop.held():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)  # the handler runs here, in the held block
+        print("held to the end")
+except Interrupted:
+    print("interrupted after it")
+"""
+
+
+def test_a_signal_in_a_held_import_takes_effect_at_its_end():
+    """A signal that lands in torch's import must not raise inside it (that aborted the node, rc -6, in one of
+    the loading runs above), yet still stop the start right after it."""
+    out = subprocess.run([sys.executable, "-c", HELD_SIGNAL], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split("\n")[:2] == ["held to the end", "interrupted after it"], out.stdout

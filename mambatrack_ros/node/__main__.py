@@ -2,14 +2,17 @@
 
 Stops cleanly on SIGINT or SIGTERM at any moment: rclpy's own signal handler would shut the context down
 under the worker (its next publish fails) and under the executor, so this module handles the signals
-itself. While loading (imports, model) a signal interrupts at once; once running it only sets a flag, the
-spin loop sees it within ``SPIN_PERIOD_S``, and the worker is stopped before the context goes away.
+itself. While loading (imports, model) a signal interrupts at once, or at the end of an import of compiled
+modules; once running it only sets a flag, the spin loop sees it within ``SPIN_PERIOD_S``, and the worker is
+stopped before the context goes away.
 Exit codes: 0 stopped, 1 could not start (the reason on one line), 2 bad command line.
 """
 from __future__ import annotations
 
 import signal
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from mambatrack_ros.runtime_threads import prepare_environment
@@ -31,14 +34,32 @@ class StopSignal:
     def __init__(self) -> None:
         self.requested = False
         self._deferred = False
+        self._holding = False
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._handle)
 
     def _handle(self, signum: int, frame: object) -> None:
         self.requested = True
+        if not self._holding:
+            self._interrupt()
+
+    def _interrupt(self) -> None:
         if not self._deferred:
             self._deferred = True  # once: a second signal must not interrupt the teardown
             raise Interrupted
+
+    @contextmanager
+    def held(self) -> Iterator[None]:
+        """A signal inside only takes effect at its end. For imports of compiled modules: torch's runs C++
+        that calls back into Python, and an exception raised there ends the process by std::terminate (rc -6).
+        """
+        self._holding = True
+        try:
+            yield
+        finally:
+            self._holding = False
+        if self.requested:
+            self._interrupt()
 
     def defer(self) -> None:
         self._deferred = True
@@ -68,11 +89,12 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
     prog = Path(argv[0]).name if argv else "mambatrack_node"
     node = None
     try:
-        import rclpy
-        import rclpy.logging
-        from rclpy.signals import SignalHandlerOptions
+        with stop.held():
+            import rclpy
+            import rclpy.logging
+            from rclpy.signals import SignalHandlerOptions
 
-        from mambatrack_ros.node.shm import clean_dead_segments
+            from mambatrack_ros.node.shm import clean_dead_segments
 
         if "--lifecycle" in argv:  # python -m mambatrack_ros.node --lifecycle
             argv.remove("--lifecycle")
@@ -86,7 +108,8 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
         if freed:
             rclpy.logging.get_logger("mambatrack").info(
                 f"removed {freed / 2**20:.0f} MiB of Fast DDS shared memory left in /dev/shm by killed processes")
-        from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast
+        with stop.held():
+            from mambatrack_ros.node.node import MambaTrackNode  # after init: torch import is slow, fail fast
 
         node = MambaTrackNode(managed=managed)
         if not managed:
