@@ -167,3 +167,20 @@ def test_presets_name_the_box() -> None:
     assert isinstance(both.box, BanBox) and hasattr(both.head, "size")
     with pytest.raises(ValueError, match=r"use one of center, ban, center\+ban"):
         get_preset("tiny").replace(box="corner")
+
+
+def test_a_ban_box_checkpoint_keeps_its_box(tmp_path) -> None:
+    """A file trained with ``--box ban`` loads as that model from its stored config, as the node and the
+    evaluation load it, not as the preset's default ``center``; its half-precision maps match the model's.
+    """
+    from mambatrack_ros.model import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(0)
+    model = build_model(get_preset("tiny").replace(box="ban", depth=1, lm_layers=1)).eval()
+    loaded = load_checkpoint(save_checkpoint(tmp_path / "ban.pt", model, half=True), expect_preset="tiny")
+    assert loaded.config.box == "ban" and isinstance(loaded.box, BanBox)
+    template, search = torch.rand(1, 3, 128, 128), torch.rand(1, 3, 256, 256)
+    with torch.no_grad():
+        want, got = model(template, search), loaded.eval()(template, search)
+    for key in ("size_map", "offset_map"):  # measured: 3e-5 and 1e-6 of the largest value
+        torch.testing.assert_close(got[key], want[key], atol=1e-3 * float(want[key].abs().max()), rtol=0, msg=key)
