@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mambatrack_ros.model.ban import BanHead, BanMatch, load_nanotrack_head
+from mambatrack_ros.model.ban import BanHead, load_nanotrack_head
 from mambatrack_ros.model.stems import NANOTRACK_V3_CHANNELS, NanoTrackStem, load_nanotrack_stem
 
 
@@ -40,9 +40,9 @@ class StemDistillation(nn.Module):
         self._teacher = [teacher.eval().requires_grad_(False)]  # a list: not a submodule, so not in aux state
         self._head: list[BanHead] = []
         if response:  # upstream's head on upstream's backbone: nothing folded in
-            match = BanMatch(NANOTRACK_V3_CHANNELS)
-            load_nanotrack_head(match.head, teacher_weights)
-            self._head.append(match.head.eval().requires_grad_(False))
+            head = BanHead()
+            load_nanotrack_head(head, teacher_weights)
+            self._head.append(head.eval().requires_grad_(False))
         self.proj = (nn.Identity() if student_dim == NANOTRACK_V3_CHANNELS
                      else nn.Conv2d(student_dim, NANOTRACK_V3_CHANNELS, 1))
 
