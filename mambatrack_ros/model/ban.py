@@ -136,10 +136,13 @@ class BanHead(BoxBranch):
         self.cls_logits = nn.Sequential(nn.Conv2d(channels, 2, 1))
         self.down_cls = nn.Sequential(nn.Conv2d(channels + CORRELATION_CHANNELS, channels, 1))
 
+    def class_tower(self, feat_z: Tensor, feat_x: Tensor) -> Tensor:
+        cls = self.down_cls(torch.cat([self.corr_pw_cls(feat_z, feat_x), self.corr_dw_cls(feat_z, feat_x)], 1))
+        return self.cls_tower(cls)
+
     def towers(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
         """The classification and box towers' output maps (B, C, 15, 15)."""
-        cls = self.down_cls(torch.cat([self.corr_pw_cls(feat_z, feat_x), self.corr_dw_cls(feat_z, feat_x)], 1))
-        return self.cls_tower(cls), self.box_tower(feat_z, feat_x)
+        return self.class_tower(feat_z, feat_x), self.box_tower(feat_z, feat_x)
 
     def forward(self, feat_z: Tensor, feat_x: Tensor) -> tuple[Tensor, Tensor]:
         """Upstream's outputs: logits (B, 2, 15, 15) (background, foreground) and exp'd box distances (B, 4, ...)."""

@@ -80,8 +80,7 @@ class StemDistillation(nn.Module):
         if self._head and student_logits is not None and student_logits.requires_grad:
             head = self._head[0].to(student_logits.device)
             with torch.no_grad():
-                cls, _ = head.towers(*targets)
-                teacher_fg = head.cls_logits(cls).softmax(dim=1)[:, 1]
+                teacher_fg = head.cls_logits(head.class_tower(*targets)).softmax(dim=1)[:, 1]
             logits = student_logits[idx.to(student_logits.device)]
             response = F.binary_cross_entropy_with_logits(logits[:, 1] - logits[:, 0], teacher_fg)
         return feature, response
