@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mambatrack_ros.model import CheckpointError, build_model, get_preset
+from mambatrack_ros.model import CheckpointError, build_model, get_preset, load_checkpoint, save_checkpoint
 from mambatrack_ros.model.ban import BanBox, BanHead, BanMatch, BoxBranch, load_nanotrack_head
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 
@@ -173,8 +173,6 @@ def test_a_ban_box_checkpoint_keeps_its_box(tmp_path) -> None:
     """A file trained with ``--box ban`` loads as that model from its stored config, as the node and the
     evaluation load it, not as the preset's default ``center``; its half-precision maps match the model's.
     """
-    from mambatrack_ros.model import load_checkpoint, save_checkpoint
-
     torch.manual_seed(0)
     model = build_model(get_preset("tiny").replace(box="ban", depth=1, lm_layers=1)).eval()
     loaded = load_checkpoint(save_checkpoint(tmp_path / "ban.pt", model, half=True), expect_preset="tiny")
