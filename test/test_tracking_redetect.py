@@ -257,3 +257,15 @@ def test_window_scale_stays_near_the_start_size():
     x, y, w, h = limit_scale((0.0, 0.0, 160.0, 80.0), start)  # grew 8x while drifting: back to 2x
     assert (w, h) == pytest.approx((40.0, 20.0)) and (x + w / 2, y + h / 2) == pytest.approx((80.0, 40.0))
     assert limit_scale((0.0, 0.0, 4.0, 2.0), start)[2:] == pytest.approx((10.0, 5.0))
+
+
+def test_warm_up_runs_every_batch_size_of_a_track_and_leaves_the_tracker_idle():
+    net = ColourSpotNet()
+    tracker = spot_tracker(net, redetect_windows=3)
+    tracker.set_prompt("the red box")
+    tracker.warm_up()
+    assert net.forwards == [1, 4] * 2, "tracking, then the lost search with its 3 windows; enhancer off, then on"
+    assert tracker.state is TrackState.IDLE and tracker.prompt == "the red box"
+    lose(tracker)
+    with pytest.raises(RuntimeError, match="idle"):
+        tracker.warm_up()

@@ -91,18 +91,11 @@ class TrackingPipeline:
         self.tracker.reset()
 
     def warm_up(self) -> None:
-        """Track a blank frame once and go back to idle (prompt and pending ROI kept).
-
-        The first network call does one-off set-up (the compiled scan kernel is loaded, and built when its
-        cache is empty, on first use); done here, a node pays for it while loading, not on its first frame.
+        """Run the network once at each batch size it will use and stay idle (prompt and pending ROI kept), so
+        a node pays for the one-off set-up while loading, not on its first frame or first loss.
         """
-        if self.tracker.state is not TrackState.IDLE:
-            return
-        size = 256
-        frame = np.zeros((size, size, 3), np.uint8)
-        self.tracker.initialize(frame, (size / 2 - 32, size / 2 - 32, 64.0, 64.0))
-        self.tracker.update(frame)
-        self.tracker.reset()
+        if self.tracker.state is TrackState.IDLE:
+            self.tracker.warm_up()
 
     def reconfigure(self, config: TrackerConfig) -> None:
         """Apply a new tracker configuration; raises (and changes nothing) when it cannot."""

@@ -208,6 +208,30 @@ class Tracker:
                                coverage=0.0 if self._scan is None else self._scan.coverage,
                                candidate=None if self._scan is None else self._scan.candidate)
 
+    def warm_up(self) -> None:
+        """Run the network at each batch size a track uses, enhancer off and on, then go back to ``idle``.
+
+        Why: the first call does one-off set-up (the compiled scan kernel is loaded), and the allocator keeps
+        the buffers of the largest batch, the lost search with its re-detection windows (runtime_memory). Paid
+        here, a node pays for both while loading, not with a latency spike and an RSS step at its first loss
+        (+43 MiB, 11 %, before; docs/measurements.md). The prompt is kept. Raises RuntimeError while tracking.
+        """
+        if self.state is not TrackState.IDLE:
+            raise RuntimeError(f"Tracker.warm_up needs the idle state, not {self.state.value}")
+        size = self._model.config.search_size
+        dark = np.zeros((size, size, 3), np.uint8)
+        bright = np.random.default_rng(0).integers(0, 256, (size, size, 3), np.uint8)
+        box = (size / 2 - 16, size / 2 - 16, 32.0, 32.0)
+        self.initialize(bright, box)
+        try:
+            with self._lock, torch.inference_mode():
+                cfg = self._config
+                for frame in (bright, dark):  # the enhancer off, then on
+                    self._search(frame, [box], cfg.search_factor, self._window(self._model.config.feat_size))
+                    self._search(frame, [box] * (1 + cfg.redetect_windows), cfg.lost_search_factor, None)
+        finally:
+            self.reset()
+
     def reset(self) -> None:
         """Back to ``idle``: template and boxes dropped; the prompt is kept for the next start."""
         with self._lock:
