@@ -51,11 +51,13 @@ $(STAMPS)/deps: requirements.txt
 	@mkdir -p $(@D) && touch $@
 
 # setup.py compiles the scan kernel against the venv's torch, hence no build isolation (whose env has no
-# torch); then the kernel must load, so a broken build fails here and not as a slow tracker later.
+# torch); then the kernel must load, so a broken build fails here and not as a slow tracker later. Last, the
+# shipped weights' ONNX graphs go into the user's cache, so the first node start does not export them.
 $(STAMPS)/package: setup.py setup.cfg package.xml $(KERNEL_SRC) $(STAMPS)/deps
 	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
 	$(VPY) -c "import sys; from mambatrack_ros.model import selective_scan as s; \
 	  s.fast_scan_available() or sys.exit(f'scan kernel: {s.fast_scan_error()}')"
+	$(VPY) -m mambatrack_ros.model.onnx_parts tiny
 	@touch $@
 
 # --rebuild only when the stamp exists, i.e. the interface sources changed since the last build.

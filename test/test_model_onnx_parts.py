@@ -125,6 +125,15 @@ def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, t
     assert exported[len(swapped):] == ["Sequential"]
 
 
+def test_the_install_step_leaves_nothing_for_a_tracker_to_export(monkeypatch, tmp_path, capsys) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    assert onnx_parts.main(["tiny"]) == 0  # what make venv runs for the shipped weights
+    assert f"5 graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
+    exported = _count_exports(monkeypatch)
+    tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))  # as the node loads it
+    assert exported == [] and isinstance(tracker.model.backbone.stem, OnnxPart)
+
+
 def test_a_broken_cached_graph_is_exported_again(monkeypatch, tmp_path, caplog) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
     torch.manual_seed(4)

@@ -122,3 +122,26 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     log.info("onnxruntime runs %s (%d threads; %d of %d graphs from the cache, %.1f s)",
              ", ".join(swapped) or "nothing", threads, cached, len(swapped), time.perf_counter() - start)
     return swapped
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Export a checkpoint's graphs into the cache now, as ``make venv`` does for the shipped weights, so that the
+    first node start on a new machine reads them instead of exporting (3.2 s of a cold start here).
+    """
+    import argparse
+
+    from mambatrack_ros.model.checkpoint import load_checkpoint
+
+    p = argparse.ArgumentParser(prog="python -m mambatrack_ros.model.onnx_parts", description=main.__doc__)
+    p.add_argument("checkpoint", nargs="?", default="tiny", help="a preset's shipped weights or a .pt (default tiny)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    swapped = use_onnxruntime(load_checkpoint(args.checkpoint, device="cpu").eval())
+    folder = onnx_cache.cache_dir()
+    print(f"{len(swapped)} graphs of {args.checkpoint!r} " + (f"in {folder}" if folder else "(no cache: "
+                                                                   f"{onnx_cache.CACHE_ENV} is empty)"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
