@@ -7,7 +7,8 @@ camera (1280x720, the textured frames with a moving square), all frames made bef
 Each round tracks 60 frames, then loses the target on 30 black frames (the lost search and the
 re-detection windows, enhancer on), then changes the prompt. It prints RSS after the start and every 10
 frames, and the step of the first loss: what the node's soak (soak_node.py) sees as growth when its
-baseline comes before the first loss. With the warm-up the start pays for every batch size a track uses.
+baseline comes before the first loss; and the ms of the first round's first lost frames with windows. With the
+warm-up the start pays for every batch size a track uses.
 """
 from __future__ import annotations
 
@@ -47,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     start = rss_mib()
     print(f"warm-up {'off' if args.no_warm_up else 'on'}: RSS {start:.1f} MiB after the start")
     before_loss = after_loss = 0.0
+    first_lost_ms: list[float] = []
     for round_ in range(args.rounds):
         tracker.initialize(frames[0], (240.0, 300.0, 160.0, 120.0))
         tracked, lost = [], []
@@ -55,7 +57,9 @@ def main(argv: list[str] | None = None) -> int:
             if i % 10 == 9:
                 tracked.append(rss_mib())
         for i in range(30):
-            tracker.update(black)
+            result = tracker.update(black)
+            if round_ == 0 and len(result.searched) > 1:
+                first_lost_ms.append(result.timings_ms["total"])
             if i % 10 == 9:
                 lost.append(rss_mib())
         if round_ == 0:
@@ -65,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         tracker.set_prompt(PROMPTS[(round_ + 1) % len(PROMPTS)])
     print(f"first loss: {before_loss:.1f} -> {after_loss:.1f} MiB ({100 * (after_loss / before_loss - 1):+.1f} %); "
           f"end {rss_mib():.1f} MiB; load average {os.getloadavg()[0]:.1f}")
+    print("the first lost frames with windows, ms: " + " ".join(f"{v:.0f}" for v in first_lost_ms[:8]))
     return 0
 
 
