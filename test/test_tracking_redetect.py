@@ -132,6 +132,9 @@ class ColourSpotNet(torch.nn.Module):
     def template_features(self, template: torch.Tensor) -> torch.Tensor:
         return template
 
+    def enhance(self, crops: torch.Tensor) -> torch.Tensor:  # no enhancer: the crops as they are
+        return crops
+
     def track(self, template_feat: torch.Tensor, search: torch.Tensor, text_feat: torch.Tensor | None = None) -> dict:
         self.forwards.append(len(search))
         if not text_feat.any():
@@ -264,8 +267,12 @@ def test_warm_up_runs_every_batch_size_of_a_track_and_leaves_the_tracker_idle():
     tracker = spot_tracker(net, redetect_windows=3)
     tracker.set_prompt("the red box")
     tracker.warm_up()
-    assert net.forwards == [1, 4] * 2, "tracking, then the lost search with its 3 windows; enhancer off, then on"
+    assert net.forwards == [1, 4], "tracking, then the lost search with its 3 windows (no enhancer pass: never)"
     assert tracker.state is TrackState.IDLE and tracker.prompt == "the red box"
+    net.forwards.clear()
+    tracker.reconfigure(tracker.config.replace(enhance_mode="always"))
+    tracker.warm_up()
+    assert net.forwards == [1, 4] * 2, "the same again with the enhancer's output"
     lose(tracker)
     with pytest.raises(RuntimeError, match="idle"):
         tracker.warm_up()

@@ -138,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     swapped = use_onnxruntime(load_checkpoint(args.checkpoint, device="cpu").eval())
     folder = onnx_cache.cache_dir()
-    print(f"{len(swapped)} graphs of {args.checkpoint!r} " + (f"in {folder}" if folder else "(no cache: "
-                                                                   f"{onnx_cache.CACHE_ENV} is empty)"))
+    where = f"in {folder}" if folder else f"(no cache: {onnx_cache.CACHE_ENV} is empty)"
+    print(f"{len(swapped)} graphs of {args.checkpoint!r} {where}")
     return 0
 
 

@@ -226,7 +226,8 @@ class Tracker:
         try:
             with self._lock, torch.inference_mode():
                 cfg = self._config
-                for frame in (bright, dark):  # the enhancer off, then on
+                # the enhancer off, then on (as initialize's templates: no dark pass when it never runs)
+                for frame in (bright, dark) if cfg.enhance_mode is not EnhanceMode.NEVER else (bright,):
                     self._search(frame, [box], cfg.search_factor, self._window(self._model.config.feat_size))
                     self._search(frame, [box] * (1 + cfg.redetect_windows), cfg.lost_search_factor, None)
         finally:
