@@ -10,7 +10,8 @@ flight's prompt, once per ``--windows`` budget (0 = re-detection off), each budg
 ``--ablate-language`` adds each budget without the flight's prompt (the generic prompt instead: no
 description). Reported per configuration, over all flights:
 
-* AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0;
+* AUC (MMOT conventions, out-of-view frames excluded) and its mean change against budget 0, with the standard
+  error of the per-flight changes;
 * frames to recovery: per reappearance (the first visible frame after the target was out of view, or
   after the canopy hid it, visibility < 0.05 -> >= 0.5), the frames until the state is ``tracking`` with IoU
   > 0.3; median per kind of event, a never-recovered event counts as infinite;
@@ -109,7 +110,7 @@ def track_flight(tracker: Tracker, scene: NightFlightScene, frames: list[np.ndar
 
 def row(label: str, tally: Tally, baseline: Tally | None) -> str:
     auc = statistics.fmean(tally.aucs)
-    delta = "" if baseline is None else f"{auc - statistics.fmean(baseline.aucs):+.3f}"
+    delta = "" if baseline is None else paired_change(tally.aucs, baseline.aucs)
     rec = [*tally.recovery["out of view"], *tally.recovery["canopy"]]
     recovered = sum(np.isfinite(rec))
     median = " / ".join(f"{statistics.median(v):g}" if v else "-" for v in tally.recovery.values())
@@ -118,6 +119,15 @@ def row(label: str, tally: Tally, baseline: Tally | None) -> str:
     return (f"| {label} | {auc:.3f} | {delta} | {recovered}/{len(rec)} | {median} | "
             f"{tally.false_recoveries} ({tally.false_on_distractor}) | {c['target']} / {c['look-alike']} / "
             f"{c['elsewhere']} | {ms['tracking']} | {ms['redetecting']} |")
+
+
+def paired_change(aucs: list[float], baseline: list[float]) -> str:
+    """Mean per-flight change with its standard error: one flight can swing a set's mean by 0.3 either way, so
+    a change means little without its noise (docs/redetection.md).
+    """
+    gains = [a - b for a, b in zip(aucs, baseline)]
+    se = statistics.stdev(gains) / len(gains) ** 0.5 if len(gains) > 1 else float("nan")
+    return f"{statistics.fmean(gains):+.3f} ± {se:.3f}"
 
 
 def label(windows: int, interval: int, suffix: str) -> str:
@@ -167,7 +177,7 @@ def main() -> int:
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
           f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, {threads} threads, "
           f"load average {load}\n")
-    print("| configuration | AUC | vs off | recovered | median frames to recovery (out of view / canopy) | "
+    print("| configuration | AUC | vs off (± s.e.) | recovered | median frames to recovery (out of view / canopy) | "
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "
           "ms redetecting |")
     print("|---|---|---|---|---|---|---|---|---|")
