@@ -149,3 +149,22 @@ def test_shared_tracking_folder_loads(shared_data: Path) -> None:
     by_name = {s.name: s for s in seqs}
     assert len(by_name["otb_Crossing"]) == 120 and by_name["otb_Crossing"].has_full_gt
     assert by_name["dtb70_Surfing06"].gt[1, 0] == 722.5
+
+
+def test_stretched_copies_scale_frames_and_boxes_on_one_axis(tmp_path: Path) -> None:
+    from mambatrack_ros.datasets.stretch import stretch_dataset
+    from mambatrack_ros.training.cli import main as train_main
+
+    _frames(tmp_path / "src" / "car1" / "img")
+    _boxes(tmp_path / "src" / "car1" / "groundtruth_rect.txt")
+    assert train_main(["stretch", str(tmp_path / "src"), str(tmp_path / "out"), "--factor", "3"]) == 0
+    stretched = {seq.name: seq for seq in load_dataset(tmp_path / "out")}
+    assert sorted(stretched) == ["car1_tall", "car1_wide"]
+    wide, tall = stretched["car1_wide"], stretched["car1_tall"]
+    assert cv2.imread(str(wide.frames[0])).shape[:2] == (8, 30)
+    assert cv2.imread(str(tall.frames[0])).shape[:2] == (24, 10)
+    np.testing.assert_allclose(wide.gt, np.array(BOXES) * [3, 1, 3, 1])
+    np.testing.assert_allclose(tall.gt, np.array(BOXES) * [1, 3, 1, 3])
+    with pytest.raises(ValueError, match="factor"):
+        stretch_dataset(tmp_path / "src", tmp_path / "bad", factor=0)
+    assert train_main(["stretch", str(tmp_path / "missing"), str(tmp_path / "x")]) == 2

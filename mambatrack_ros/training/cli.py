@@ -1,4 +1,5 @@
-"""`mambatrack-train`: stage 1 (`enhancer`), stage 2 (`tracker`), `export` of a release checkpoint.
+"""`mambatrack-train`: stage 1 (`enhancer`), stage 2 (`tracker`), `export` of a release checkpoint, and the data
+helpers `render` (generated flights), `stretch` (shape-validation copies) and `sheet` (an enhancer contact sheet).
 
 Multi-GPU / multi-node: start the same command with `torchrun --nproc_per_node N ...`; on CPU, DDP runs
 over gloo. `--resume auto` continues from `<out>/last.pt` when it exists.
@@ -126,6 +127,10 @@ def parser() -> argparse.ArgumentParser:
     ren.add_argument("--target", default="random", choices=("vehicle", "person", "random"))
     ren.add_argument("--out-of-view", action="store_true", help="the drone looks away once (NaN ground truth)")
     ren.add_argument("--export", default="", help="also write the flights as OTB-layout sequences here")
+    st = sub.add_parser("stretch", help="validation copies of sequences stretched wide and tall (target shapes)")
+    st.add_argument("source", help="a dataset folder (any layout mambatrack-eval reads)")
+    st.add_argument("out", help="where <seq>_wide and <seq>_tall are written (OTB layout)")
+    st.add_argument("--factor", type=float, default=2.0)
     exp = sub.add_parser("export", help="strip the training state: a release checkpoint for weights/")
     exp.add_argument("checkpoint")
     exp.add_argument("output")
@@ -294,6 +299,12 @@ def render(args: argparse.Namespace) -> None:
         print(f"wrote {len(export_sequences(args.out, args.export))} sequences under {args.export}")
 
 
+def stretch(args: argparse.Namespace) -> None:
+    from mambatrack_ros.datasets.stretch import stretch_dataset
+
+    print(f"wrote {len(stretch_dataset(args.source, args.out, args.factor))} sequences under {args.out}")
+
+
 def sheet(args: argparse.Namespace) -> None:
     import cv2
     import numpy as np
@@ -313,8 +324,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = parser().parse_args(argv)
     try:
-        if args.command in ("export", "render", "sheet"):
-            {"export": export, "render": render, "sheet": sheet}[args.command](args)
+        if args.command in ("export", "render", "sheet", "stretch"):
+            {"export": export, "render": render, "sheet": sheet, "stretch": stretch}[args.command](args)
             return 0
         cfg = _config(args)
         build = enhancer_stage(args, cfg) if args.command == "enhancer" else tracker_stage(args, cfg)
