@@ -31,7 +31,7 @@ for group in ${@:-train val eval}; do
       for s in "$SHARED/tracking/dtb70_Surfing06" "$SHARED/tracking/otb_Crossing" "$SHARED"/tracking_eval/*; do
         link "$s" runs/eval5
       done
-      $TRAIN render runs/synth_test10 --seeds 900100:900106 --fps 10 --target vehicle --export runs/synth_test10_otb
+      $TRAIN render runs/synth_test10 --seeds 900100:900106 --fps 10 --target vehicle
       $TRAIN render runs/synth_test10 --seeds 7:8 --fps 10 --target vehicle --export runs/synth_test10_otb;;
     *) echo "tools/make_data.sh: unknown group '$group' (train, val or eval)" >&2; exit 2;;
   esac

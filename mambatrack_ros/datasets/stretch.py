@@ -13,26 +13,26 @@ import numpy as np
 
 from mambatrack_ros.datasets.sequences import load_dataset
 
-STRETCHES = {"wide": (1, 0), "tall": (0, 1)}  # which axis the factor applies to: (x, y)
-
 
 def stretch_dataset(source: str | Path, out: str | Path, factor: float = 2.0) -> list[Path]:
     """Write ``<seq>_wide`` and ``<seq>_tall`` under ``out`` for every sequence of ``source`` (any layout)."""
     if factor <= 0:
         raise ValueError(f"stretch factor must be > 0, got {factor}")
+    scales = {"wide": (factor, 1.0), "tall": (1.0, factor)}  # (x, y)
     written = []
     for seq in load_dataset(source):
-        for tag, (on_x, on_y) in STRETCHES.items():
-            fx, fy = factor if on_x else 1.0, factor if on_y else 1.0
-            folder = Path(out) / f"{seq.name}_{tag}"
+        folders = {tag: Path(out) / f"{seq.name}_{tag}" for tag in scales}
+        for folder in folders.values():
             (folder / "img").mkdir(parents=True, exist_ok=True)
-            for frame in seq.frames:
-                image = cv2.imread(str(frame), cv2.IMREAD_COLOR)
-                if image is None:
-                    raise ValueError(f"{frame}: not a readable image")
-                cv2.imwrite(str(folder / "img" / frame.name),
+        for frame in seq.frames:  # each frame read once, written once per stretch
+            image = cv2.imread(str(frame), cv2.IMREAD_COLOR)
+            if image is None:
+                raise ValueError(f"{frame}: not a readable image")
+            for tag, (fx, fy) in scales.items():
+                cv2.imwrite(str(folders[tag] / "img" / frame.name),
                             cv2.resize(image, None, fx=fx, fy=fy, interpolation=cv2.INTER_LINEAR))
-            np.savetxt(folder / "groundtruth_rect.txt", seq.gt * np.array([fx, fy, fx, fy]), fmt="%.2f",
+        for tag, (fx, fy) in scales.items():
+            np.savetxt(folders[tag] / "groundtruth_rect.txt", seq.gt * np.array([fx, fy, fx, fy]), fmt="%.2f",
                        delimiter=",")
-            written.append(folder)
+        written += folders.values()
     return written

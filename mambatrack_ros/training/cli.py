@@ -324,8 +324,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     args = parser().parse_args(argv)
     try:
-        if args.command in ("export", "render", "sheet", "stretch"):
-            {"export": export, "render": render, "sheet": sheet, "stretch": stretch}[args.command](args)
+        helper = {"export": export, "render": render, "sheet": sheet, "stretch": stretch}.get(args.command)
+        if helper is not None:
+            helper(args)
             return 0
         cfg = _config(args)
         build = enhancer_stage(args, cfg) if args.command == "enhancer" else tracker_stage(args, cfg)
