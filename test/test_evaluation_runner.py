@@ -1,4 +1,5 @@
 """Running trackers: specs, result files, resume, parallel jobs, darkened protocol, the CLI end to end."""
+import json
 import os
 from pathlib import Path
 
@@ -108,6 +109,28 @@ def test_cli_end_to_end_on_fixture(dataset: Path, tmp_path: Path, capsys: pytest
     assert cli.main(["--dataset", str(dataset), "--tracker", f"results:{out / 'results' / 'squares' / 'MIL'},"
                      "name=Copy", "--out", str(tmp_path / "ext"), "--no-progress"]) == 0
     assert "| Copy |" in capsys.readouterr().out
+
+
+def test_several_darken_seeds_are_pooled_into_their_mean(dataset: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "eval"
+    assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--protocol", "darkened", "--darken-seed", "3,4",
+                     "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "## squares (darkened, seed 3)" in printed and "## squares (darkened, pooled over seeds 3, 4)" in printed
+    scores = {tag: json.loads((out / "report" / tag / "scores.json").read_text())["MIL"]
+              for tag in ("squares-dark3", "squares-dark4", "squares-dark3+4")}
+    pooled = scores["squares-dark3+4"]
+    assert pooled["overall"]["num_sequences"] == 4
+    assert pooled["overall"]["auc"] == pytest.approx(
+        (scores["squares-dark3"]["overall"]["auc"] + scores["squares-dark4"]["overall"]["auc"]) / 2)
+    assert pooled["per_sequence"]["s1 (seed 4)"] == scores["squares-dark4"]["per_sequence"]["s1"]
+    # the two darkenings differ, so the pooled figure is not one seed's twice
+    assert result_path(out / "results" / "squares-dark3", "MIL", "s1").read_text() != \
+        result_path(out / "results" / "squares-dark4", "MIL", "s1").read_text()
+    with pytest.raises(SystemExit):  # argparse's usage error, exit status 2
+        cli.main(["--dataset", str(dataset), "--tracker", "mil", "--darken-seed", "1,1", "--out", str(out)])
+    assert "a seed is given twice" in capsys.readouterr().err
 
 
 def test_cli_errors_are_one_line(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

@@ -7,7 +7,8 @@ Example::
 
 Results land in ``OUT/results/<tag>/<tracker>/<seq>.txt`` (rerunning resumes), reports in
 ``OUT/report/<tag>/``; ``<tag>`` is the dataset name, ``-dark<seed>`` for the darkened-day protocol and
-``-first<N>`` with ``--max-frames``. The overall tables are also printed to stdout.
+``-first<N>`` with ``--max-frames``. With several darkening seeds (``--darken-seed 0,1,2``) each seed has its own
+report and ``<dataset>-dark0+1+2`` pools them. The overall tables are also printed to stdout.
 """
 from __future__ import annotations
 
@@ -17,7 +18,13 @@ import sys
 from pathlib import Path
 
 from mambatrack_ros.datasets.sequences import Sequence, load_dataset
-from mambatrack_ros.evaluation.report import evaluate_folder, markdown_report, write_report
+from mambatrack_ros.evaluation.report import (
+    TrackerEvaluation,
+    evaluate_folder,
+    markdown_report,
+    pool_runs,
+    write_report,
+)
 from mambatrack_ros.evaluation.runner import RunOptions, run_tracker
 from mambatrack_ros.evaluation.trackers import TrackerSpec, check_available, parse_tracker_spec
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
@@ -37,7 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "csrt | kcf | results:DIR[,name=..]  (repeat for several)")
     p.add_argument("--protocol", choices=("plain", "darkened", "both"), default="plain",
                    help="darkened: frames darkened by datasets.darken with a fixed seed per sequence")
-    p.add_argument("--darken-seed", type=int, default=0, help="base seed of the darkened-day protocol")
+    p.add_argument("--darken-seed", type=parse_seeds, default=[0], metavar="SEED[,SEED..]",
+                   help="base seed of the darkened-day protocol; several (0,1,2) run it once per seed and add a "
+                        "report pooled over them, since one darkening of a small set is one roll of its luck")
     p.add_argument("--sequences", default="", help="comma-separated subset of sequence names")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each sequence")
     p.add_argument("--jobs", type=int, default=1, help="sequences tracked in parallel processes")
@@ -48,6 +57,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--darken-seed``: one seed or distinct comma-separated seeds."""
+    try:
+        seeds = [int(part) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a seed or seeds such as 0,1,2, got {text!r}") from None
+    if len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"a seed is given twice in {text!r}")
+    return seeds
 
 
 def _select(sequences: list[Sequence], names: str) -> list[Sequence]:
@@ -61,11 +81,15 @@ def _select(sequences: list[Sequence], names: str) -> list[Sequence]:
     return [by_name[n] for n in wanted]
 
 
+def _tag(dataset: str, seeds: str | None, max_frames: int | None) -> str:
+    return dataset + (f"-dark{seeds}" if seeds is not None else "") + (f"-first{max_frames}" if max_frames else "")
+
+
 def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: str, options: RunOptions,
-                 args: argparse.Namespace) -> str:
-    """Run, score and report one protocol; returns its Markdown report."""
-    tag = dataset + (f"-dark{options.darken_seed}" if options.darken_seed is not None else "") + (
-        f"-first{options.max_frames}" if options.max_frames else "")
+                 args: argparse.Namespace) -> list[TrackerEvaluation]:
+    """Run, score and report one protocol; prints its overall table and returns its evaluations."""
+    seed = None if options.darken_seed is None else str(options.darken_seed)
+    tag = _tag(dataset, seed, options.max_frames)
     results = args.out / "results" / tag
     evaluations = []
     for spec in specs:
@@ -74,8 +98,14 @@ def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: s
         folder = Path(spec.target) if spec.kind == "results" else results / spec.name
         evaluations.append(evaluate_folder(spec.name, folder, sequences, options.max_frames, args.invalid_gt))
     title = dataset + (f" (darkened, seed {options.darken_seed})" if options.darken_seed is not None else "")
-    write_report(args.out / "report" / tag, title, evaluations)
-    return markdown_report(title, evaluations, per_sequence=False)
+    _report(args.out / "report" / tag, title, evaluations)
+    return evaluations
+
+
+def _report(folder: Path, title: str, evaluations: list[TrackerEvaluation]) -> None:
+    write_report(folder, title, evaluations)
+    sys.stdout.write(markdown_report(title, evaluations, per_sequence=False) + "\n")
+    sys.stdout.flush()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,11 +125,17 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"two trackers share a name in {names}; add ,name=LABEL to one")
         sequences = _select(load_dataset(args.dataset, args.dataset_name or None), args.sequences)
         dataset = args.dataset_name or args.dataset.resolve().name
-        seeds = {"plain": [None], "darkened": [args.darken_seed], "both": [None, args.darken_seed]}[args.protocol]
-        for seed in seeds:
-            options = RunOptions(darken_seed=seed, max_frames=args.max_frames)
-            sys.stdout.write(run_protocol(sequences, args.tracker, dataset, options, args) + "\n")
-            sys.stdout.flush()
+        if args.protocol != "darkened":
+            run_protocol(sequences, args.tracker, dataset, RunOptions(max_frames=args.max_frames), args)
+        if args.protocol != "plain":
+            dark = {f"seed {seed}": run_protocol(sequences, args.tracker, dataset,
+                                                 RunOptions(darken_seed=seed, max_frames=args.max_frames), args)
+                    for seed in args.darken_seed}
+            if len(dark) > 1:
+                seeds = "+".join(str(seed) for seed in args.darken_seed)
+                _report(args.out / "report" / _tag(dataset, seeds, args.max_frames),
+                        f"{dataset} (darkened, pooled over seeds {', '.join(map(str, args.darken_seed))})",
+                        pool_runs(dark))
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"mambatrack-eval: error: {exc}", file=sys.stderr)
         return 2

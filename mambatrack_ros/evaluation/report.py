@@ -107,6 +107,23 @@ def evaluate_folder(tracker: str, folder: Path | str, sequences: list[Sequence],
                              _mean_fps(folder, scored))
 
 
+def pool_runs(runs: dict[str, list[TrackerEvaluation]]) -> list[TrackerEvaluation]:
+    """One evaluation per tracker over several runs of the same sequences, such as the darkened protocol under
+    several seeds: each sequence of each run counts once, so the overall is the mean over the runs, and one
+    darkening's luck on a small set weighs 1 / len(runs). Keys label the runs in the per-sequence names
+    (``seq (seed 1)``); attribute tables are left out.
+    """
+    labelled = [(label, e) for label, evaluations in runs.items() for e in evaluations]
+    pooled = []
+    for name in dict.fromkeys(e.tracker for _, e in labelled):
+        per_seq = {f"{seq} ({label})": scores for label, e in labelled if e.tracker == name
+                   for seq, scores in e.per_sequence.items()}
+        fps = [e.fps for _, e in labelled if e.tracker == name and np.isfinite(e.fps)]
+        pooled.append(TrackerEvaluation(name, per_seq, aggregate(per_seq.values()),
+                                        fps=float(np.mean(fps)) if fps else float("nan")))
+    return pooled
+
+
 def _fmt(v: float) -> str:
     return "—" if not np.isfinite(v) else f"{v:.3f}"
 
