@@ -81,15 +81,20 @@ def _select(sequences: list[Sequence], names: str) -> list[Sequence]:
     return [by_name[n] for n in wanted]
 
 
-def _tag(dataset: str, seeds: str | None, max_frames: int | None) -> str:
-    return dataset + (f"-dark{seeds}" if seeds is not None else "") + (f"-first{max_frames}" if max_frames else "")
+def _names(dataset: str, seeds: list[int], max_frames: int | None) -> tuple[str, str]:
+    """(folder tag, report title) of the plain protocol (no seeds), one darkening, or several pooled."""
+    tag = dataset + (f"-dark{'+'.join(map(str, seeds))}" if seeds else "") + (
+        f"-first{max_frames}" if max_frames else "")
+    if not seeds:
+        return tag, dataset
+    listed = ", ".join(map(str, seeds))
+    return tag, f"{dataset} (darkened, {'seed' if len(seeds) == 1 else 'pooled over seeds'} {listed})"
 
 
 def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: str, options: RunOptions,
                  args: argparse.Namespace) -> list[TrackerEvaluation]:
     """Run, score and report one protocol; prints its overall table and returns its evaluations."""
-    seed = None if options.darken_seed is None else str(options.darken_seed)
-    tag = _tag(dataset, seed, options.max_frames)
+    tag, title = _names(dataset, [] if options.darken_seed is None else [options.darken_seed], options.max_frames)
     results = args.out / "results" / tag
     evaluations = []
     for spec in specs:
@@ -97,7 +102,6 @@ def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: s
                     threads=args.threads)
         folder = Path(spec.target) if spec.kind == "results" else results / spec.name
         evaluations.append(evaluate_folder(spec.name, folder, sequences, options.max_frames, args.invalid_gt))
-    title = dataset + (f" (darkened, seed {options.darken_seed})" if options.darken_seed is not None else "")
     _report(args.out / "report" / tag, title, evaluations)
     return evaluations
 
@@ -132,10 +136,8 @@ def main(argv: list[str] | None = None) -> int:
                                                  RunOptions(darken_seed=seed, max_frames=args.max_frames), args)
                     for seed in args.darken_seed}
             if len(dark) > 1:
-                seeds = "+".join(str(seed) for seed in args.darken_seed)
-                _report(args.out / "report" / _tag(dataset, seeds, args.max_frames),
-                        f"{dataset} (darkened, pooled over seeds {', '.join(map(str, args.darken_seed))})",
-                        pool_runs(dark))
+                tag, title = _names(dataset, args.darken_seed, args.max_frames)
+                _report(args.out / "report" / tag, title, pool_runs(dark))
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"mambatrack-eval: error: {exc}", file=sys.stderr)
         return 2
