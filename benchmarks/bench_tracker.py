@@ -1,7 +1,7 @@
 """Per-frame latency of ``Tracker.update`` on real frames, per preset, enhancer off and on; then the peers.
 
     .venv/bin/python benchmarks/bench_tracker.py [--presets tiny paper] [--peers nano nano3] [--frames 30] \
-        [--device cpu] [--mlle-scale S] [--runtimes torch onnxruntime]
+        [--device cpu] [--mlle-scale S] [--runtimes torch onnxruntime] [--threads N] [--hog]
 
 Uses the committed weights of a preset when present, else random weights of the same architecture (the
 latency does not depend on the weight values; the table says which). `--mlle-scale` runs the enhancer at
@@ -12,6 +12,7 @@ started on the sequence's first ground-truth box. Threads as the commands set th
 The peers are the evaluation's NanoTrack v2 (``nano``: ``cv2.TrackerNano``) and v3 (``nano3``: onnxruntime),
 timed through the same ``update`` that ``mambatrack-eval`` calls (RGB frame in, box out), with OpenCV and
 onnxruntime on the same thread count; a peer whose files or packages are missing is reported as skipped.
+``--hog`` runs it all beside a ``while True: pass`` process (one busy core, as a robot's other work).
 """
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ import statistics
 import sys
 import time
 from pathlib import Path
+
+from hog import cpu_hog
 
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
 
@@ -140,6 +143,7 @@ def main() -> int:
     parser.add_argument("--mlle-scale", type=int, default=0, help="enhancer mlle_scale (0: the checkpoint's)")
     parser.add_argument("--runtimes", nargs="*", default=["torch", "onnxruntime"], choices=["torch", "onnxruntime"],
                         help="what runs the stem and head on the CPU, one table row pair each")
+    parser.add_argument("--hog", action="store_true", help="everything beside a CPU hog (one busy core)")
     args = parser.parse_args()
     sequence = DATA / args.sequence
     if not sequence.is_dir():
@@ -148,13 +152,15 @@ def main() -> int:
     threads = apply_threads(args.threads)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"sequence {args.sequence}, torch {torch.__version__}, {threads} threads, "
+          f"{'one core held by a CPU hog, ' if args.hog else ''}"
           f"load average {load} (on a shared machine the figures scale with it)\n")
-    if args.presets:
-        print_presets(args, sequence)
-    if args.presets and args.peers:
-        print()
-    if args.peers:
-        print_peers(args, sequence, threads)
+    with cpu_hog(args.hog):
+        if args.presets:
+            print_presets(args, sequence)
+        if args.presets and args.peers:
+            print()
+        if args.peers:
+            print_peers(args, sequence, threads)
     return 0
 
 

@@ -1,13 +1,17 @@
 """How many threads the tracker's processes use for torch, OpenMP and OpenCV, set on purpose.
 
-Why: torch's default is one intra-op thread per core whose idle threads spin-wait. Each op ends on a barrier
-that waits for every thread, so when another process keeps one of two cores busy a frame took seconds
-(benchmarks/bench_threads.py: 2.4 s against ~0.05-0.1 s with OMP_WAIT_POLICY=PASSIVE, so that idle OpenMP
-threads sleep). PASSIVE only works when set before torch is imported: the commands call `prepare_environment`
-first thing (`mambatrack_ros.entry`, the node's main). With it in place the default is every CPU this process
-may run on: on two cores beside a busy core, replay and the node ran 1.4-2.6x faster on two threads than on
-one. Without it (a library user who did not set it) the default is one thread, which cannot collapse. The
-inter-op pool is not used by inference and stays at one thread.
+Why one by default: the tracker's network is many small ops (a 64x64 enhancer pass, five scans over 320
+tokens), and a second intra-op thread is woken and joined at every one of them. On this project's 2-core
+machine that costs more than it gives: `Tracker.update` with the enhancer on took 18-26 ms a frame on one
+thread against 31-39 ms on two, idle, and 19-26 against 23-29 ms beside a busy core (one thread faster in 7
+of 8 runs); `mambatrack-replay` of a 720p bag ran at 40-48 frames/s against 28-37
+(benchmarks/bench_threads.py, bench_replay_720p.py; docs/measurements.md). One thread also leaves the other
+cores to the camera driver and the ROS executor.
+
+More threads (``--threads N``, the node's ``threads``) need idle OpenMP threads to sleep, not spin: spinning
+threads collapse beside a busy core (a frame took 2.4 s with torch's defaults). So the commands set
+OMP_WAIT_POLICY=PASSIVE before torch is imported (`prepare_environment`, from `mambatrack_ros.entry` and the
+node's main), unless the user chose a policy. The inter-op pool is not used by inference and stays at one thread.
 """
 from __future__ import annotations
 
@@ -22,20 +26,15 @@ log = logging.getLogger(__name__)
 WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
 
 
-def default_threads() -> int:
-    """Every CPU this process may run on (its affinity, not the machine's count) when idle OpenMP threads
-    sleep (OMP_WAIT_POLICY=PASSIVE), else 1: spinning threads collapse beside a busy core.
-    """
-    if os.environ.get(WAIT_POLICY_ENV, "").strip().upper() == "PASSIVE":
-        return len(os.sched_getaffinity(0))
-    return 1
+DEFAULT_THREADS = 1
+"""What ``threads=0`` means: one intra-op thread (the module docstring says why)."""
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     """The ``--threads`` option every tracking command has (the node's ``threads`` parameter)."""
     parser.add_argument("--threads", type=int, default=0,
-                        help="torch intra-op and OpenCV threads; 0 (default) = every CPU this process may use, "
-                             "or 1 when OMP_WAIT_POLICY is not PASSIVE")
+                        help="torch intra-op, onnxruntime and OpenCV threads; 0 (default) = 1: the tracker's ops are "
+                             "small, and on 2 cores one thread ran 1.2-1.5x faster than two")
 
 
 def prepare_environment() -> None:
@@ -47,7 +46,7 @@ def prepare_environment() -> None:
 
 
 def apply_threads(threads: int = 0) -> int:
-    """Set torch intra-op (and MKL / OpenMP), torch inter-op and OpenCV threads; 0 = `default_threads()`.
+    """Set torch intra-op (and MKL / OpenMP), torch inter-op and OpenCV threads; 0 = `DEFAULT_THREADS`.
 
     Returns the intra-op count in use. Call it before the first torch op, from any thread: torch applies the
     count to threads that start their first parallel op later (the node's worker thread).
@@ -57,7 +56,7 @@ def apply_threads(threads: int = 0) -> int:
     import cv2
     import torch
 
-    count = threads or default_threads()
+    count = threads or DEFAULT_THREADS
     torch.set_num_threads(count)
     if torch.get_num_interop_threads() != 1:
         try:

@@ -39,6 +39,7 @@ mambatrack:
     publish_enhanced_image: true
     enabled: true
     diagnostics_period: 1.0     # seconds, > 0
-    # CPU threads of the worker (torch intra-op, OpenCV); 0 = every CPU the node may use (1 when
-    # OMP_WAIT_POLICY is not PASSIVE, which the node sets unless told otherwise). Only read at start.
+    # CPU threads of the worker (torch intra-op, onnxruntime, OpenCV); 0 = 1, which ran 1.2-1.5x faster
+    # than 2 on 2 cores (the network's ops are small). More need OMP_WAIT_POLICY=PASSIVE, which the node
+    # sets unless told otherwise. Only read at start.
     threads: 0                  # >= 0

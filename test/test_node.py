@@ -5,7 +5,6 @@ the last one stops it with SIGINT.
 """
 from __future__ import annotations
 
-import os
 import statistics
 import time
 
@@ -22,7 +21,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from vision_msgs.msg import Detection2DArray
 
-from mambatrack_ros.runtime_threads import default_threads
+from mambatrack_ros.runtime_threads import DEFAULT_THREADS
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image, stamp_ns
 from msg_adapters.detections import detections_to_tracks
 from msg_adapters.diagnostics import read_diagnostics
@@ -132,10 +131,8 @@ def test_prompt_published_before_the_node_started_is_received(harness):
     harness.proc.wait_for_log(rf"prompt set: '{PROMPT}'", timeout=60)
 
 
-def test_threads_default_is_every_cpu_as_the_node_makes_idle_threads_sleep(harness, monkeypatch):
-    # the node's main sets PASSIVE before torch loads, unless the environment already chose a policy
-    monkeypatch.setenv("OMP_WAIT_POLICY", os.environ.get("OMP_WAIT_POLICY", "PASSIVE"))
-    harness.proc.wait_for_log(rf"mambatrack ready: .* {default_threads()} thread\(s\)", timeout=5)
+def test_threads_default_is_one(harness):
+    harness.proc.wait_for_log(rf"mambatrack ready: .* {DEFAULT_THREADS} thread\(s\)", timeout=5)
 
 
 def test_best_effort_camera_gets_detections_with_the_image_header(harness):

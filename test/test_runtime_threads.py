@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from mambatrack_ros.runtime_threads import apply_threads, default_threads
+from mambatrack_ros.runtime_threads import DEFAULT_THREADS, apply_threads
 
 
 def _run(code: str, **env: str) -> dict:
@@ -33,27 +33,17 @@ print(json.dumps(dict(used=used, torch=torch.get_num_threads(), interop=torch.ge
 """
 
 
-CPUS = len(os.sched_getaffinity(0))
-
-
 @pytest.mark.parametrize("threads", [0, 1, 2])
 def test_apply_threads_sets_torch_interop_and_opencv(threads):
     got = _run(PROBE.format(threads=threads))
-    want = threads or CPUS  # prepare_environment made the idle threads sleep: every CPU
+    want = threads or DEFAULT_THREADS
     assert got["used"] == got["torch"] == got["cv2"] == want and got["interop"] == 1
     assert got["policy"] == "PASSIVE"
 
 
-def test_a_wait_policy_the_user_chose_is_kept_and_spinning_threads_default_to_one():
-    got = _run(PROBE.format(threads=0), OMP_WAIT_POLICY="ACTIVE")
-    assert got["policy"] == "ACTIVE" and got["used"] == got["torch"] == 1
-
-
-def test_default_is_every_cpu_with_passive_waiting_else_one(monkeypatch):
-    monkeypatch.setenv("OMP_WAIT_POLICY", "passive")
-    assert default_threads() == CPUS
-    monkeypatch.delenv("OMP_WAIT_POLICY")
-    assert default_threads() == 1
+def test_a_wait_policy_the_user_chose_is_kept():
+    got = _run(PROBE.format(threads=2), OMP_WAIT_POLICY="ACTIVE")
+    assert got["policy"] == "ACTIVE" and got["used"] == got["torch"] == 2
 
 
 @pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])

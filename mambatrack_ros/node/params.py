@@ -28,8 +28,8 @@ _NODE_OPTIONS = (
     Option("publish_enhanced_image", bool, True, "Publish enhanced_image (only computed while someone subscribes)."),
     Option("enabled", bool, True, "Process images; the enable service sets this too."),
     Option("diagnostics_period", float, 1.0, "Seconds between /diagnostics messages.", low=0.0, low_open=True),
-    Option("threads", int, 0, "torch and OpenCV threads of the worker; 0 = every CPU the node may use (1 if "
-           "OMP_WAIT_POLICY is not PASSIVE). Read at start only.", low=0),
+    Option("threads", int, 0, "torch, onnxruntime and OpenCV threads of the worker; 0 = 1 (the tracker's ops are "
+           "small: on 2 cores one thread ran 1.2-1.5x faster than two). Read at start only.", low=0),
 )
 PARAMETERS: dict[str, Option] = {**OPTIONS, **{opt.name: opt for opt in _NODE_OPTIONS}}
 """Every parameter the node declares, by name: the tracker's options first, then the node's own."""
