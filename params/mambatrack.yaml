@@ -20,7 +20,7 @@ mambatrack:
     template_factor: 2.0        # > 0
     search_factor: 4.0          # > 0
     lost_search_factor: 6.0     # > 0 and >= search_factor: the wider search while lost
-    min_box_size: 10.0          # > 0, smallest box side in pixels
+    min_box_size: 4.0           # > 0, smallest box side in pixels
     size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
     # While lost, search the whole frame: windows per frame (0 = off); a candidate needs redetect_threshold
     # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames

@@ -77,7 +77,7 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
         result = tracker.update(scene(120, shift))
         x, y, w, h = result.box
         assert result.state in (TrackState.TRACKING, TrackState.LOST)
-        assert 0 <= x and 0 <= y and x + w <= 320 and y + h <= 240 and min(w, h) >= 10.0
+        assert 0 <= x and 0 <= y and x + w <= 320 and y + h <= 240 and min(w, h) >= 4.0
         assert 0.0 <= result.score <= 1.0
         assert set(result.timings_ms) == {"crop", "enhance", "network", "post", "total"}
         assert all(v >= 0 for v in result.timings_ms.values())
@@ -86,6 +86,12 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
     assert tracker.state is TrackState.IDLE and tracker.prompt == "a grey car"
     with pytest.raises(RuntimeError):
         tracker.update(scene(120))
+
+
+def test_a_small_target_keeps_its_size(model):
+    """A 6x5 px ROI (a car seen from high up) is tracked at its size, not blown up to OSTrack's 10 px floor."""
+    assert make_tracker(model).initialize(scene(120), (150.0, 110.0, 6.0, 5.0)).box == (150.0, 110.0, 6.0, 5.0)
+    assert make_tracker(model, min_box_size=10.0).initialize(scene(120), (150.0, 110.0, 6.0, 5.0)).box[2:] == (10.0, 10.0)
 
 
 def test_auto_device_prefers_cuda(model):

@@ -137,7 +137,8 @@ class TrackerConfig:
     search_factor: float = option(4.0, "Search crop side as a multiple of the target side.", low=0.0, low_open=True)
     lost_search_factor: float = option(6.0, "Search factor while lost, around the last confident box, with no "
                                        "cosine window; at least search_factor.", low=0.0, low_open=True)
-    min_box_size: float = option(10.0, "Smallest box side in pixels after clipping (OSTrack's clip margin).",
+    min_box_size: float = option(4.0, "Smallest box side in pixels after clipping; small, since night UAV "
+                                 "targets shrink to a few pixels (OSTrack's clip margin of 10 capped them).",
                                  low=0.0, low_open=True)
     size_rate: float = option(1.0, "Share of the predicted box-size change applied per frame, in (0, 1]; "
                               "1 = OSTrack (no damping).", low=0.0, high=1.0, low_open=True)
