@@ -90,8 +90,9 @@ def test_life_cycle_idle_tracking_reset(checkpoint):
 
 def test_a_small_target_keeps_its_size(model):
     """A 6x5 px ROI (a car seen from high up) is tracked at its size, not blown up to OSTrack's 10 px floor."""
-    assert make_tracker(model).initialize(scene(120), (150.0, 110.0, 6.0, 5.0)).box == (150.0, 110.0, 6.0, 5.0)
-    assert make_tracker(model, min_box_size=10.0).initialize(scene(120), (150.0, 110.0, 6.0, 5.0)).box[2:] == (10.0, 10.0)
+    roi = (150.0, 110.0, 6.0, 5.0)
+    assert make_tracker(model).initialize(scene(120), roi).box == roi
+    assert make_tracker(model, min_box_size=10.0).initialize(scene(120), roi).box[2:] == (10.0, 10.0)
 
 
 def test_auto_device_prefers_cuda(model):
