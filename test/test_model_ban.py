@@ -182,3 +182,38 @@ def test_a_ban_box_checkpoint_keeps_its_box(tmp_path) -> None:
         want, got = model(template, search), loaded.eval()(template, search)
     for key in ("size_map", "offset_map"):  # measured: 3e-5 and 1e-6 of the largest value
         torch.testing.assert_close(got[key], want[key], atol=1e-3 * float(want[key].abs().max()), rtol=0, msg=key)
+
+
+def test_fused_boxes_take_the_branch_where_the_two_agree_and_the_head_where_they_do_not() -> None:
+    model = build_model(get_preset("tiny").replace(box="center+ban", depth=1, lm_layers=1))
+    head_size, head_offset = torch.full((1, 2, 1, 3), 0.2), torch.zeros(1, 2, 1, 3)
+    # cells: the same box; 5 % wider (agreeing: the branch's); 3x wider (disagreeing: the head's)
+    ban_size = torch.tensor([[[[0.2, 0.21, 0.6]], [[0.2, 0.2, 0.2]]]])
+    ban_offset = torch.full((1, 2, 1, 3), 0.4)
+    size, offset = model._fuse_boxes(head_size, head_offset, ban_size, ban_offset)
+    torch.testing.assert_close(size[0, :, 0, 0], torch.tensor([0.2, 0.2]))
+    assert abs(float(size[0, 0, 0, 1]) - 0.21) < 0.0005 and float(offset[0, 0, 0, 1]) > 0.38
+    assert abs(float(size[0, 0, 0, 2]) - 0.2) < 1e-4 and abs(float(offset[0, 0, 0, 2])) < 1e-4
+    with pytest.raises(ValueError, match="box_agreement=0.0 must be > 0"):
+        get_preset("tiny").replace(box_agreement=0.0)
+
+
+def test_export_adds_the_box_branch_to_a_centre_box_file(pth, tmp_path) -> None:
+    """``mambatrack-train export --box-weights``, as the shipped file was made: the centre-box model's weights
+    kept, the branch upstream's, the config and the file's record saying so."""
+    from mambatrack_ros.training.cli import main
+
+    torch.manual_seed(0)
+    centre = build_model(get_preset("tiny").replace(depth=1, lm_layers=1)).eval()
+    source = save_checkpoint(tmp_path / "centre.pt", centre)
+    out = tmp_path / "fused.pt"
+    assert main(["export", str(source), str(out), "--box-weights", str(pth), "--box-agreement", "0.25"]) == 0
+    fused = load_checkpoint(out)
+    assert (fused.config.box, fused.config.box_agreement) == ("center+ban", 0.25) and isinstance(fused.box, BanBox)
+    for key, value in centre.state_dict().items():
+        torch.testing.assert_close(fused.state_dict()[key], value, msg=key)
+    want = BoxBranch()
+    load_nanotrack_head(want, pth, centre.backbone.stem.neck)
+    torch.testing.assert_close(fused.box.branch.state_dict(), want.state_dict())
+    assert torch.load(out, weights_only=False)["trained"]["box"]["trained"] is False
+    assert main(["export", str(out), str(tmp_path / "twice.pt"), "--box-weights", str(pth)]) == 2

@@ -11,7 +11,7 @@ from typing import Optional
 import torch
 from torch import Tensor, nn
 
-from .ban import BanBox
+from .ban import BanBox, load_nanotrack_head
 from .cmm import CrossModalMamba
 from .head import CenterPredictor
 from .language import LanguageEncoder
@@ -117,16 +117,26 @@ class MambaTrack(nn.Module):
         box at the score's peak.
         """
         score = self.head(feat)
-        parts = self.config.box_parts
         if self.box is None:
             size, offset = self.head.box_maps(feat)
         else:
             size, offset = self.box(template_feat, search_feat).split(2, dim=1)
-            if "center" in parts:
-                head_size, head_offset = self.head.box_maps(feat)
-                size, offset = (size * head_size).sqrt(), 0.5 * (offset + head_offset)
+            if "center" in self.config.box_parts:
+                size, offset = self._fuse_boxes(*self.head.box_maps(feat), size, offset)
         return {"score_map": score, "size_map": size, "offset_map": offset,
                 "pred_boxes": self.head.cal_bbox(score, size, offset)}
+
+    def _fuse_boxes(self, head_size: Tensor, head_offset: Tensor, ban_size: Tensor,
+                    ban_offset: Tensor) -> tuple[Tensor, Tensor]:
+        """``center+ban``: per cell, the branch's box where the two boxes' sizes agree, the centre head's where
+        they do not. Why: the branch, trained upstream on millions of pairs, sizes real targets better (+0.04-0.06
+        AUC on the held-out real pair in every try), but fails on targets unlike its data (the generated night
+        vehicles, stretched copies), and there it disagrees with the head trained here. The weight is smooth, so a
+        small change of either size never flips the box.
+        """
+        ratio = torch.log(ban_size / head_size)
+        weight = torch.exp(-(ratio.abs().amax(1, keepdim=True) / self.config.box_agreement) ** 2)
+        return head_size * torch.exp(weight * ratio), head_offset + weight * (ban_offset - head_offset)
 
 
 def _check_crop(name: str, img: Tensor, size: int) -> None:
@@ -139,6 +149,19 @@ def build_model(config: ModelConfig) -> MambaTrack:
     return MambaTrack(config, mlle=MLLE(config), backbone=build_encoder(config), language=LanguageEncoder(config),
                       cmm=CrossModalMamba(config), head=CenterPredictor(config),
                       box=BanBox(config) if "ban" in config.box_parts else None)
+
+
+def with_box_branch(model: MambaTrack, path: str, agreement: float) -> MambaTrack:
+    """A copy of centre-box `model` (same weights, eval mode) with NanoTrack v3's box branch from `path`
+    (``nanotrackv3.pth``) added and fused by agreement (``box: center+ban``), read through the model's own stem
+    projection: the branch as upstream trained it, untrained here.
+    """
+    if model.box is not None:
+        raise ValueError(f"with_box_branch: the model already has box {model.config.box!r}")
+    out = build_model(model.config.replace(box="center+ban", box_agreement=agreement))
+    out.load_state_dict(model.state_dict(), strict=False)
+    load_nanotrack_head(out.box.branch, path, out.backbone.stem.neck)
+    return out.to(next(model.parameters()).device).eval()
 
 
 def with_mlle_scale(model: MambaTrack, scale: int) -> MambaTrack:

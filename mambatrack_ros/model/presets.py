@@ -28,9 +28,12 @@ class ModelConfig:
     stem: str = "patch"
     match: str = "none"
     # box: "center" (the centre head's size and offset towers, OSTrack's), "ban" (NanoTrack v3's pretrained box
-    # branch on the stem maps gives the size and offset maps; nanotrack_v3 stem only) or "center+ban" (both: the
-    # geometric mean of their sizes, the mean of their offsets). The score map is the centre head's in each.
+    # branch on the stem maps gives the size and offset maps; nanotrack_v3 stem only) or "center+ban" (both, fused
+    # by agreement: each cell takes the branch's box where the two sizes agree and the centre head's where they
+    # differ, the branch's weight exp(-(r / box_agreement)^2) for r the larger |log| ratio of their sides; see
+    # MambaTrack.maps). The score map is the centre head's in each.
     box: str = "center"
+    box_agreement: float = 0.3
     # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
     embed_dim: int = 384
     depth: int = 24
@@ -82,6 +85,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.match={self.match!r}: use one of {', '.join(MATCHES)}")
         if self.box not in BOXES:
             raise ValueError(f"ModelConfig.box={self.box!r}: use one of {', '.join(BOXES)}")
+        if not self.box_agreement > 0:
+            raise ValueError(f"ModelConfig.box_agreement={self.box_agreement!r} must be > 0 (a log size ratio)")
         for field_, reads_ban in (("match", "ban" in self.match_aids), ("box", "ban" in self.box_parts)):
             if reads_ban and self.stem != "nanotrack_v3":
                 raise ValueError(f"ModelConfig.{field_}={getattr(self, field_)!r} reads NanoTrack v3's head, which "

@@ -23,8 +23,8 @@ from mambatrack_ros.model.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from mambatrack_ros.model.mambatrack import build_model
-from mambatrack_ros.model.presets import BOXES, get_preset
+from mambatrack_ros.model.mambatrack import build_model, with_box_branch
+from mambatrack_ros.model.presets import BOXES, ModelConfig, get_preset
 from mambatrack_ros.model.stems import NanoTrackStem, load_nanotrack_stem
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training import data_spec
@@ -138,6 +138,10 @@ def parser() -> argparse.ArgumentParser:
     exp.add_argument("--card", default="", help="JSON file of facts (data, steps, metrics) stored as 'card'")
     exp.add_argument("--enhancer", default="", help="take the enhancer (mlle.*) from this stage-1 checkpoint")
     exp.add_argument("--half", action="store_true", help="store weights as fp16 (half the file; loaded as fp32)")
+    exp.add_argument("--box-weights", default="", help="nanotrackv3.pth: add its box branch, fused with the centre "
+                     "head's box by agreement (box: center+ban), untrained")
+    exp.add_argument("--box-agreement", type=float, default=ModelConfig.box_agreement,
+                     help="with --box-weights: the log size ratio at which the branch's weight falls to 1/e")
     return ap
 
 
@@ -273,8 +277,13 @@ def take_enhancer(model: nn.Module, path: str) -> None:
 def export(args: argparse.Namespace) -> Path:
     """Model weights + config + preset + version (+ a card), without optimiser state: small and final."""
     model = load_checkpoint(args.checkpoint, device="cpu", expect_preset=args.preset or None)
-    training = read_checkpoint(args.checkpoint).get("training", {})
-    extra = {"trained": {"tracker": _summary(training)}}
+    source = read_checkpoint(args.checkpoint)
+    extra = {"trained": source["trained"] if "trained" in source and "training" not in source  # a release file
+             else {"tracker": _summary(source.get("training", {}))}}
+    if args.box_weights:
+        model = with_box_branch(model, args.box_weights, args.box_agreement)
+        extra["trained"]["box"] = {"source": Path(args.box_weights).name, "trained": False,
+                                   "agreement": args.box_agreement}
     if args.enhancer:
         take_enhancer(model, args.enhancer)
         extra["trained"]["enhancer"] = _summary(read_checkpoint(args.enhancer).get("training", {}))
