@@ -159,7 +159,10 @@ def with_box_branch(model: MambaTrack, path: str, agreement: float) -> MambaTrac
     if model.box is not None:
         raise ValueError(f"with_box_branch: the model already has box {model.config.box!r}")
     out = build_model(model.config.replace(box="center+ban", box_agreement=agreement))
-    out.load_state_dict(model.state_dict(), strict=False)
+    result = out.load_state_dict(model.state_dict(), strict=False)
+    if result.unexpected_keys or any(not key.startswith("box.") for key in result.missing_keys):
+        raise ValueError(f"with_box_branch: the model's weights do not fit its own config with a box branch: "
+                         f"{result.unexpected_keys[:3]} {result.missing_keys[:3]}")
     load_nanotrack_head(out.box.branch, path, out.backbone.stem.neck)
     return out.to(next(model.parameters()).device).eval()
 

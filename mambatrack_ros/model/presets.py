@@ -31,7 +31,7 @@ class ModelConfig:
     # branch on the stem maps gives the size and offset maps; nanotrack_v3 stem only) or "center+ban" (both, fused
     # by agreement: each cell takes the branch's box where the two sizes agree and the centre head's where they
     # differ, the branch's weight exp(-(r / box_agreement)^2) for r the larger |log| ratio of their sides; see
-    # MambaTrack.maps). The score map is the centre head's in each.
+    # MambaTrack._fuse_boxes). The score map is the centre head's in each.
     box: str = "center"
     box_agreement: float = 0.3
     # visual encoder (Vim-S: 384 x 24, bimamba v2, outputs averaged)
