@@ -30,6 +30,7 @@ import numpy as np
 from mambatrack_ros.datasets.darken import DarkenConfig, SequenceDarkener
 from mambatrack_ros.datasets.sequences import Sequence, read_boxes
 from mambatrack_ros.evaluation.trackers import SequenceTracker, TrackerSpec, build_tracker, fingerprint
+from mambatrack_ros.runtime_threads import DEFAULT_THREADS
 
 log = logging.getLogger(__name__)
 
@@ -209,8 +210,8 @@ def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path,
                 jobs: int = 1, progress: bool = True, threads: int = 0) -> list[str]:
     """Track every sequence that has no complete result yet; returns the names that were run.
 
-    ``threads`` is per worker process when ``jobs`` > 1 (0: the CPUs shared between them); with one job the
-    caller's thread settings apply (`runtime_threads.apply_threads`).
+    ``threads`` is per worker process when ``jobs`` > 1 (0: `runtime_threads.DEFAULT_THREADS`, as every command's
+    default); with one job the caller's thread settings apply (`runtime_threads.apply_threads`).
     """
     if not spec.runs:
         return []
@@ -244,7 +245,7 @@ def _run_pool(spec: TrackerSpec, todo: list[Sequence], results_dir: Path, option
     ctx = get_context("spawn")  # no fork after torch / OpenCV threads have started
     manager = ctx.Manager()
     ticks = manager.Queue()
-    threads = threads or max(1, len(os.sched_getaffinity(0)) // jobs)
+    threads = threads or DEFAULT_THREADS
     try:
         with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=_init_worker,
                                  initargs=(ticks, threads)) as pool:
