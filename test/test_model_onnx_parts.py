@@ -128,8 +128,9 @@ def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, t
 def test_the_install_step_leaves_nothing_for_a_tracker_to_export(monkeypatch, tmp_path, capsys) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
     assert onnx_parts.main(["tiny"]) == 0  # what make venv runs for the shipped weights
-    graphs = len(list((tmp_path / "onnx").glob("*.onnx")))  # stem, the aid, the head's towers, the box branch
-    assert graphs >= 4 and f"{graphs} graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
+    # stem, ban aid, the head's score / offset / size towers, the box branch (box: center+ban)
+    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 6
+    assert f"6 graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
     exported = _count_exports(monkeypatch)
     tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))  # as the node loads it
     assert exported == [] and isinstance(tracker.model.backbone.stem, OnnxPart)
