@@ -6,9 +6,14 @@
 The node runs in its own process (committed ``tiny`` weights, CPU, best-effort camera QoS as a real camera
 offers), this process publishes the frames, a new prompt every ``--prompt-every`` s and a new ROI (a
 re-init) every ``--reinit-every`` s, and reads /detections and /diagnostics. Every ``--report-every`` s it
-prints the node's RSS, frames processed and dropped (the node's own counters) and the end-to-end latency
+prints the node's RSS, frames processed and dropped (the node's own counters), the end-to-end latency
 of that window (image stamp, taken just before publish, to the detections arriving here: both ends on this
-machine's wall clock). Passes (exit 0) when the RSS never grows more than ``--tolerance`` % above its value
+machine's wall clock) and the share of its detections on the square (IoU >= 0.5).
+
+The square moves to and fro across the frame (``--motion smooth``, as a camera sees a target). ``--motion
+jump`` is the loop of the soaks before 2026-12-20: the square jumps back across the frame (576 px at
+1280x720) every 10 frames, which the tracker loses whatever the prompt, so it measures the node while
+re-detecting. Passes (exit 0) when the RSS never grows more than ``--tolerance`` % above its value
 at ``--baseline-after`` s (default: the first minute, or half of a shorter run) and no worker error was
 reported. ``--json`` also writes the figures.
 """
@@ -37,7 +42,9 @@ from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
 
+from mambatrack_ros.evaluation.metrics import iou  # noqa: E402
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns  # noqa: E402
+from msg_adapters.detections import detections_to_tracks  # noqa: E402
 from msg_adapters.diagnostics import read_diagnostics  # noqa: E402
 
 PROMPTS = ("yellow box", "bright square", "the target")
@@ -54,6 +61,7 @@ class Window:
     dropped: int
     published: int
     latency_ms: dict[str, float]
+    on_target: float | None  # share of this window's detections with IoU >= 0.5 to the square
 
 
 @dataclass
@@ -62,8 +70,10 @@ class SoakResult:
     size: str
     rate_hz: float
     baseline_after_s: float
+    motion: str = "smooth"
     windows: list[Window] = field(default_factory=list)
     latency_ms: dict[str, float] = field(default_factory=dict)
+    on_target: float | None = None
     processed: int = 0
     dropped: int = 0
     published: int = 0
@@ -81,17 +91,32 @@ def percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(a, 50)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
+MOTIONS = {"smooth": [*range(0, 40, 4), *range(36, 0, -4)], "jump": list(range(0, 40, 4))}
+"""``moving_square`` steps per loop: to and fro (the square moves 16 px a frame at 1280x720), or forth and
+back in one frame."""
+
+
+def square_box(step: int, width: int, height: int) -> tuple[float, float, float, float]:
+    """Where ``moving_square(step)`` draws the square, in pixels of a ``width`` x ``height`` frame."""
+    sx, sy = width / 320, height / 240
+    return ((60 + 4 * step) * sx, 100 * sy, 40 * sx, 40 * sy)
+
+
 class Camera(threading.Thread):
-    """Publishes pre-built frames at ``rate`` Hz, each stamped with the wall clock just before publish.
+    """Publishes pre-built frames at ``rate`` Hz, each stamped with the wall clock just before publish, and
+    keeps where the square was at each stamp.
 
     ``reinit(roi_pub, roi)`` sends the ROI just before the next first frame of the loop, the frame it was
-    drawn on: the square is elsewhere on the other nine, and a ROI there would template the background.
+    drawn on: the square is elsewhere on the others, and a ROI there would template the background.
     """
 
-    def __init__(self, publisher, width: int, height: int, rate: float) -> None:
+    def __init__(self, publisher, width: int, height: int, rate: float, motion: str = "smooth") -> None:
         super().__init__(name="soak-camera", daemon=True)
         self._pub, self._period = publisher, 1.0 / rate
-        self._frames = [rgb_to_image(moving_square(i, height, width)) for i in range(0, 40, 4)]
+        steps = MOTIONS[motion]
+        self._frames = [rgb_to_image(moving_square(i, height, width)) for i in steps]
+        self._boxes = [square_box(i, width, height) for i in steps]
+        self.truth: dict[int, tuple[float, float, float, float]] = {}  # stamp (ns) -> the square's box
         self.published = 0
         self.stop_event = threading.Event()
         self._reinit: tuple | None = None
@@ -102,23 +127,41 @@ class Camera(threading.Thread):
     def run(self) -> None:
         next_t = time.monotonic()
         while not self.stop_event.is_set():
-            msg = self._frames[self.published % len(self._frames)]
-            if self._reinit is not None and self.published % len(self._frames) == 0:
+            k = self.published % len(self._frames)
+            msg = self._frames[k]
+            if self._reinit is not None and k == 0:
                 roi_pub, roi = self._reinit
                 self._reinit = None
                 roi_pub.publish(box_to_roi(roi))
-            msg.header = make_header(time.time_ns(), "camera")
+            stamp = time.time_ns()
+            self.truth[stamp] = self._boxes[k]
+            msg.header = make_header(stamp, "camera")
             self._pub.publish(msg)
             self.published += 1
             next_t += self._period
             self.stop_event.wait(max(0.0, next_t - time.monotonic()))
 
 
+def on_target(camera: Camera, received: list) -> float | None:
+    """Share of the received Detection2DArray messages whose box has IoU >= 0.5 with the square at their
+    stamp; a message with no detection counts as off. None for no messages.
+    """
+    if not received:
+        return None
+    hits = 0
+    for msg in received:
+        tracks = detections_to_tracks(msg)
+        truth = camera.truth.get(stamp_ns(msg.header))
+        if tracks and truth is not None:
+            hits += float(iou(np.array([tracks[0].box]), np.array([truth]))[0]) >= 0.5
+    return hits / len(received)
+
+
 def soak(duration: float, width: int, height: int, rate: float, prompt_every: float, reinit_every: float,
          report_every: float, baseline_after: float, tolerance_pct: float, log_dir: Path,
-         params: tuple[str, ...] = ()) -> SoakResult:
-    result = SoakResult(duration, f"{width}x{height}", rate, baseline_after)
-    roi = (240.0 * width / 1280, 300.0 * height / 720, 160.0 * width / 1280, 120.0 * height / 720)
+         params: tuple[str, ...] = (), motion: str = "smooth") -> SoakResult:
+    result = SoakResult(duration, f"{width}x{height}", rate, baseline_after, motion)
+    roi = square_box(0, width, height)
     node = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", "device:=cpu", "-p", "checkpoint:=tiny",
                         "-p", "diagnostics_period:=1.0", *(a for p in params for a in ("-p", p))],
                       log_dir / "soak_node.log")
@@ -132,13 +175,14 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
         for pub in (camera_pub, roi_pub, prompt_pub):
             client.wait_for_subscribers(pub)
         prompt_pub.publish(make_string(PROMPTS[0]))
-        roi_pub.publish(box_to_roi(roi))
-        camera = Camera(camera_pub, width, height, rate)
+        camera = Camera(camera_pub, width, height, rate, motion)
+        camera.reinit(roi_pub, roi)  # just before the first frame: a ROI sent earlier may meet a later frame
         start = time.monotonic()
         camera.start()
         next_prompt, next_reinit, next_report = prompt_every, reinit_every, report_every
         prompts, seen = 1, 0
         all_latencies: list[float] = []
+        all_received: list = []
         while (elapsed := time.monotonic() - start) < duration:
             time.sleep(0.05)
             if elapsed >= next_prompt:
@@ -150,16 +194,20 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
             if elapsed >= next_report or elapsed + 0.05 >= duration:
                 timed = detections.timed
                 window = [(t - stamp_ns(m.header)) / 1e6 for t, m in timed[seen:]]
+                received = [m for _, m in timed[seen:]]
                 seen = len(timed)
                 all_latencies += window
+                all_received += received
                 status = _status(diagnostics)
                 w = Window(round(elapsed, 1), node.rss_bytes() / 2**20, int(status.get("frames_processed", 0)),
-                           int(status.get("frames_dropped", 0)), camera.published, percentiles(window))
+                           int(status.get("frames_dropped", 0)), camera.published, percentiles(window),
+                           on_target(camera, received))
                 result.windows.append(w)
                 lat = w.latency_ms
                 print(f"t={w.t_s:6.1f} s  RSS {w.rss_mib:7.1f} MiB  published {w.published:6d}  "
                       f"processed {w.processed:6d}  dropped {w.dropped:6d}  latency p50/p95/max "
                       + (f"{lat['p50']:.0f}/{lat['p95']:.0f}/{lat['max']:.0f} ms" if lat else "-")
+                      + ("" if w.on_target is None else f"  on target {100 * w.on_target:.0f} %")
                       + f"  {status.get('state', '?')} (lost {status.get('frames_lost', 0)})", flush=True)
                 next_report += report_every
         camera.stop_event.set()
@@ -168,6 +216,7 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
         status = _status(diagnostics)
         assert node.stop() == 0, node.log_text()[-3000:]
     result.latency_ms = percentiles(all_latencies)
+    result.on_target = on_target(camera, all_received)
     result.processed, result.dropped = int(status.get("frames_processed", 0)), int(status.get("frames_dropped", 0))
     result.worker_errors, result.published = int(status.get("worker_errors", 0)), camera.published
     base = next((w.rss_mib for w in result.windows if w.t_s >= baseline_after), result.windows[-1].rss_mib)
@@ -198,21 +247,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--tolerance", type=float, default=5.0, help="allowed RSS growth in %% (default 5)")
     p.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                    help="a node parameter, as ros-args -p takes it (repeatable), e.g. redetect_interval:=4")
+    p.add_argument("--motion", choices=sorted(MOTIONS), default="smooth",
+                   help="smooth: the square moves to and fro; jump: it jumps back across the frame every 10 frames")
     p.add_argument("--json", type=Path, help="also write the figures here")
     p.add_argument("--log-dir", type=Path, default=Path("/tmp/mambatrack_soak"), help="node log folder")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
     baseline = args.baseline_after if args.baseline_after is not None else min(60.0, args.duration / 2)
     print(f"soak: {args.duration:.0f} s of {width}x{height} at {args.rate:g} Hz, prompt every {args.prompt_every:g} s, "
-          f"re-init every {args.reinit_every:g} s, RSS baseline at {baseline:g} s; {os.cpu_count()} CPUs, "
+          f"re-init every {args.reinit_every:g} s, motion {args.motion}, RSS baseline at {baseline:g} s; "
+          f"{os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f}", flush=True)
     result = soak(args.duration, width, height, args.rate, args.prompt_every, args.reinit_every, args.report_every,
-                  baseline, args.tolerance, args.log_dir, tuple(args.param))
+                  baseline, args.tolerance, args.log_dir, tuple(args.param), args.motion)
     lat = result.latency_ms
     print(f"\npublished {result.published}, processed {result.processed}, dropped {result.dropped} "
           f"(newest wins), worker errors {result.worker_errors}")
     if lat:
         print(f"latency p50 {lat['p50']:.0f} ms, p95 {lat['p95']:.0f} ms, max {lat['max']:.0f} ms")
+    if result.on_target is not None:
+        print(f"on target (IoU >= 0.5 with the square): {100 * result.on_target:.1f} % of the detections")
     print(f"RSS {result.rss_baseline_mib:.1f} MiB at {baseline:g} s, max after {result.rss_max_after_baseline_mib:.1f} "
           f"MiB: {result.rss_growth_pct:+.1f} % (limit {args.tolerance:g} %): {'PASS' if result.passed else 'FAIL'}")
     if args.json:
