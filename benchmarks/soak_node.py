@@ -62,6 +62,7 @@ class Window:
     published: int
     latency_ms: dict[str, float]
     on_target: float | None  # share of this window's detections with IoU >= 0.5 to the square
+    stage_ms: dict[str, float]  # the node's mean per-stage times over its last diagnostics period
 
 
 @dataclass
@@ -201,14 +202,16 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
                 status = _status(diagnostics)
                 w = Window(round(elapsed, 1), node.rss_bytes() / 2**20, int(status.get("frames_processed", 0)),
                            int(status.get("frames_dropped", 0)), camera.published, percentiles(window),
-                           on_target(camera, received))
+                           on_target(camera, received), _stages(status))
                 result.windows.append(w)
                 lat = w.latency_ms
                 print(f"t={w.t_s:6.1f} s  RSS {w.rss_mib:7.1f} MiB  published {w.published:6d}  "
                       f"processed {w.processed:6d}  dropped {w.dropped:6d}  latency p50/p95/max "
                       + (f"{lat['p50']:.0f}/{lat['p95']:.0f}/{lat['max']:.0f} ms" if lat else "-")
                       + ("" if w.on_target is None else f"  on target {100 * w.on_target:.0f} %")
-                      + f"  {status.get('state', '?')} (lost {status.get('frames_lost', 0)})", flush=True)
+                      + f"  {status.get('state', '?')} (lost {status.get('frames_lost', 0)})"
+                      + ("  stages " + " ".join(f"{k} {v:.1f}" for k, v in w.stage_ms.items()) + " ms"
+                         if w.stage_ms else ""), flush=True)
                 next_report += report_every
         camera.stop_event.set()
         camera.join(5)
@@ -225,6 +228,12 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
     result.rss_growth_pct = 100.0 * (max(after) - base) / base
     result.passed = result.rss_growth_pct <= tolerance_pct and result.worker_errors == 0 and result.processed > 0
     return result
+
+
+def _stages(status: dict[str, str]) -> dict[str, float]:
+    """The node's per-stage mean times (``stage_NAME_ms`` in its diagnostics) by NAME."""
+    return {key[len("stage_"):-len("_ms")]: float(value) for key, value in status.items()
+            if key.startswith("stage_") and key.endswith("_ms")}
 
 
 def _status(diagnostics) -> dict[str, str]:

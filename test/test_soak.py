@@ -1,6 +1,7 @@
 """The soak benchmark, shortened: 30 s of 30 Hz 1280x720 through the live node with a prompt change and a
 re-init; the node's RSS must stay flat after the first 10 s (10 % here, against the benchmark's 5 %: the
-short run has fewer samples to average the allocator's noise over) and no worker error may be reported."""
+short run has fewer samples to average the allocator's noise over), no worker error may be reported, and the
+detections must stay on the square."""
 import json
 import subprocess
 import sys
@@ -18,4 +19,5 @@ def test_short_soak_keeps_memory_flat(tmp_path):
     result = json.loads(out.read_text())
     assert result["passed"] and result["processed"] > 30 and result["worker_errors"] == 0
     assert result["processed"] + result["dropped"] <= result["published"] + 1
+    assert result["on_target"] >= 0.9, "the shipped weights follow the square through the prompt change and re-init"
     print(proc.stdout)
