@@ -1,12 +1,13 @@
 """Global re-detection on generated night flights: AUC, frames to recovery, false recoveries, live rate.
 
     .venv/bin/python benchmarks/bench_redetect.py [--seeds 910000:910008] [--frames 200] [--fps 10] \
-        [--windows 0 2] [--intervals 1 4] [--ablate-language] [--no-out-of-view] [--threads N]
+        [--windows 0 2] [--intervals 1 4] [--crops 0 1] [--ablate-language] [--no-out-of-view] [--threads N]
 
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
 flight's prompt, once per ``--windows`` budget (0 = re-detection off), each budget above 0 once per
-``--intervals`` value (``redetect_interval``: after a full sweep, windows only on every N-th lost frame).
+``--intervals`` value (``redetect_interval``: after a full sweep, windows only on every N-th lost frame) and
+once per ``--crops`` value (``redetect_crops``: a lost frame's crop budget).
 ``--ablate-language`` adds each budget without the flight's prompt (the generic prompt instead: no
 description). Reported per configuration, over all flights:
 
@@ -130,10 +131,11 @@ def paired_change(aucs: list[float], baseline: list[float]) -> str:
     return f"{statistics.fmean(gains):+.3f} ± {se:.3f}"
 
 
-def label(windows: int, interval: int, suffix: str) -> str:
+def label(windows: int, interval: int, crops: int, suffix: str) -> str:
     if not windows:
         return "off" + suffix
-    return f"redetect {windows}" + ("" if interval == 1 else f" every {interval}") + suffix
+    return (f"redetect {windows}" + ("" if interval == 1 else f" every {interval}")
+            + ("" if not crops else f", {crops} crops") + suffix)
 
 
 def main() -> int:
@@ -144,6 +146,9 @@ def main() -> int:
     parser.add_argument("--windows", type=int, nargs="+", default=[0, 2], help="redetect_windows budgets")
     parser.add_argument("--intervals", type=int, nargs="+", default=[TrackerConfig.redetect_interval],
                         help="redetect_interval values, each with every budget above 0")
+    parser.add_argument("--crops", type=int, nargs="+", default=[TrackerConfig.redetect_crops],
+                        help="redetect_crops values (a lost frame's crop budget, 0: none), each with every budget "
+                             "above 0")
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
     parser.add_argument("--ablate-language", action="store_true", help="also each budget with the generic prompt")
@@ -156,20 +161,21 @@ def main() -> int:
     seeds = range(int(first), int(end) if end else int(first) + 1)
     flight = NightFlightConfig(num_frames=args.frames, fps=args.fps, target="vehicle", num_distractors=3,
                                out_of_view=not args.no_out_of_view)
-    budgets = [(n, k) for n in args.windows for k in (args.intervals if n else [1])]
-    configs = [(label(n, k, ""), n, k, True) for n, k in budgets]
+    budgets = [(n, k, c) for n in args.windows for k in (args.intervals if n else [1])
+               for c in (args.crops if n else [0])]
+    configs = [(label(*budget, ""), *budget, True) for budget in budgets]
     if args.ablate_language:
-        configs += [(label(n, k, ", no prompt"), n, k, False) for n, k in budgets]
+        configs += [(label(*budget, ", no prompt"), *budget, False) for budget in budgets]
     model = load_checkpoint(args.checkpoint)
     trackers = {name: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
-                                            redetect_interval=k, redetect_threshold=args.threshold,
+                                            redetect_interval=k, redetect_crops=c, redetect_threshold=args.threshold,
                                             redetect_confirm_frames=args.confirm), model=model)
-                for name, n, k, _ in configs}
-    tallies = {name: Tally() for name, _, _, _ in configs}
+                for name, n, k, c, _ in configs}
+    tallies = {name: Tally() for name, *_ in configs}
     for seed in seeds:
         scene = NightFlightScene(flight, seed)
         frames = [scene.render(i) for i in range(len(scene))]
-        for name, _, _, language in configs:
+        for name, *_, language in configs:
             track_flight(trackers[name], scene, frames, scene.prompt if language else "", tallies[name])
         print(f"{scene.name}: " + ", ".join(f"{k} {t.aucs[-1]:.3f}" for k, t in tallies.items()),
               file=sys.stderr, flush=True)
@@ -181,7 +187,7 @@ def main() -> int:
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "
           "ms redetecting |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for name, n, _, language in configs:  # each against re-detection off with the same prompt use
+    for name, n, *_, language in configs:  # each against re-detection off with the same prompt use
         baseline = tallies.get("off" if language else "off, no prompt")
         print(row(name, tallies[name], None if n == 0 else baseline))
     return 0

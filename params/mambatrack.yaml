@@ -26,6 +26,7 @@ mambatrack:
     # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames
     redetect_windows: 2         # >= 0, windows per frame while lost; 0 = off
     redetect_interval: 1        # >= 1, after a full sweep, windows only on every N-th lost frame
+    redetect_crops: 2           # >= 0, most crops a lost frame searches; 1 = a tracked frame's cost; 0 = no cap
     redetect_threshold: 0.5     # [0, 1], the score a window needs to become a candidate
     redetect_confirm_frames: 1  # >= 1, frames a candidate must score again
     # Inputs

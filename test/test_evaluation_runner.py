@@ -188,12 +188,15 @@ def test_redetect_spec_sets_the_tracker_options_and_names_the_run(tmp_path: Path
     spec = parse_tracker_spec("mambatrack:tiny,redetect_windows=3,redetect_threshold=0.6,"
                               "redetect_confirm_frames=2,device=cpu")
     assert spec.name == ("MambaTrack-tiny-redetect_windows_3-redetect_threshold_0.6-redetect_confirm_frames_2")
-    assert fingerprint(spec)["redetect"] == "3:0.6:2"
-    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_windows=0"))["redetect"] == "0:0.5:1"
+    assert fingerprint(spec)["redetect"] == "3:0.6:2:crops=2"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_windows=0"))["redetect"] == "0:0.5:1", \
+        "with re-detection off its later options do not act, and the key is what it was before them"
     config = MambaTrackRunner(spec)._tracker.config
     assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
-    assert fingerprint(parse_tracker_spec("mambatrack:tiny"))["redetect"] == "2:0.5:1", "the defaults, recorded"
-    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_interval=4"))["redetect"] == "2:0.5:1:4"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny"))["redetect"] == "2:0.5:1:crops=2", "the defaults"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_interval=4"))["redetect"] == "2:0.5:1:4:crops=2"
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,redetect_crops=0"))["redetect"] == "2:0.5:1", \
+        "no budget: the key of the runs made before the option"
     with pytest.raises(ValueError, match="redetect_windows must be an integer"):
         parse_tracker_spec("mambatrack,redetect_windows=two")
     with pytest.raises(ValueError, match="redetect_threshold must be a number in"):

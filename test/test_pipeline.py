@@ -122,7 +122,8 @@ def test_debug_image_shows_the_windows_searched_while_redetecting(checkpoint):
     from mambatrack_ros.pipeline.overlay import _WINDOW_COLOUR
 
     config = TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never", score_threshold=1.0,
-                           lost_frames=1, redetect_windows=2, redetect_threshold=1.0)  # every frame a miss
+                           lost_frames=1, redetect_windows=2, redetect_threshold=1.0,  # every frame a miss
+                           redetect_crops=0)  # three windows: where their top edges overlap, LINE_AA reaches the colour
     pipeline = TrackingPipeline(config, initial_box=(60.0, 100.0, 40.0, 40.0))
     outputs = [pipeline.process(rgb_to_image(scene(i), make_header(i, "camera")), want_debug=True) for i in range(4)]
     last = outputs[-1]

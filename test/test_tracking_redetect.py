@@ -91,6 +91,24 @@ def test_a_long_loss_costs_one_crop_between_window_frames():
     assert found[-1].state is TrackState.TRACKING, "the lost search still finds it on a frame without windows"
 
 
+@pytest.mark.parametrize("windows,crops,batches", [(2, 1, [1, 1]), (3, 2, [2, 2]), (2, 3, [3, 3]), (2, 0, [3, 3])])
+def test_a_crop_budget_caps_every_lost_frame(windows, crops, batches):
+    """Within a budget smaller than the lost search plus the windows, the lost search takes every other frame
+    and windows the rest; the windows still sweep the whole frame, and the lost search still finds the target."""
+    net = ColourSpotNet()
+    tracker = spot_tracker(net, redetect_windows=windows, redetect_crops=crops)
+    lose(tracker)
+    scan = tracker._scan_for(frame_with())
+    del net.forwards[:]
+    results = [tracker.update(frame_with()) for _ in range(2 * len(scan))]
+    assert net.forwards == batches * len(scan), "every lost frame within the budget"
+    lost_search = scan.window(scan.origin)
+    with_it = [lost_search in r.searched for r in results]
+    assert with_it == ([True] * len(results) if batches[0] > windows else [True, False] * len(scan))
+    assert results[-1].coverage == 1.0, "the windows still sweep the whole frame"
+    assert tracker.update(frame_with(("red", 100.0, 80.0))).candidate is not None, "found by the lost search"
+
+
 def test_candidate_needs_the_threshold_and_confirmation_in_a_row():
     scan = RedetectScan(H, W, (300.0, 160.0, 30.0, 20.0), 6.0, 2)
     assert not scan.propose((1.0, 2.0, 3.0, 4.0), 0.49, 0.5) and scan.candidate is None
@@ -110,6 +128,7 @@ def test_candidate_needs_the_threshold_and_confirmation_in_a_row():
                                            ({"redetect_windows": 1.5}, "redetect_windows"),
                                            ({"redetect_confirm_frames": 0}, "redetect_confirm_frames"),
                                            ({"redetect_interval": 0}, "redetect_interval"),
+                                           ({"redetect_crops": -1}, "redetect_crops"),
                                            ({"redetect_threshold": 1.5}, "redetect_threshold")])
 def test_config_validates_the_redetect_options(changes, field):
     with pytest.raises(ValueError, match=f"TrackerConfig.{field}"):
@@ -165,7 +184,7 @@ def iou(a, b) -> float:
 
 def spot_tracker(net: ColourSpotNet, **changes) -> Tracker:
     options = {"device": "cpu", "enhance_mode": "never", "lost_frames": 2, "min_box_size": 4.0, "redetect_windows": 0,
-               **changes}
+               "redetect_crops": 0, **changes}  # no crop budget unless a test sets one: every window every frame
     return Tracker(TrackerConfig(**options), model=net)
 
 

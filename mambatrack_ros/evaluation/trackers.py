@@ -271,10 +271,15 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
             raise FileNotFoundError(f"checkpoint {str(path)!r} not found (tracker {spec.name})")
         out["checkpoint_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
         # re-detection's settings in force, defaults too: runs made before it existed, or with other defaults,
-        # must not be taken for runs with it; an interval of 1 is what runs did before that option existed
-        names = ("windows", "threshold", "confirm_frames") + (("interval",) if spec.option("redetect_interval") != 1
-                                                               else ())
-        out["redetect"] = ":".join(str(spec.option(f"redetect_{name}")) for name in names)
+        # must not be taken for runs with it. An interval of 1 and no crop budget are what runs did before those
+        # options existed, and with no windows neither acts, so then they leave the key as it was.
+        windows = spec.option("redetect_windows")
+        parts = [str(spec.option(f"redetect_{name}")) for name in ("windows", "threshold", "confirm_frames")]
+        if windows and spec.option("redetect_interval") != 1:
+            parts.append(str(spec.option("redetect_interval")))
+        if windows and spec.option("redetect_crops"):
+            parts.append(f"crops={spec.option('redetect_crops')}")
+        out["redetect"] = ":".join(parts)
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()

@@ -149,6 +149,10 @@ class TrackerConfig:
                                     "candidate, they are searched on every N-th lost frame only (the search "
                                     "around the last confident box runs every frame): a long loss costs fewer "
                                     "network passes, and recovery is slower; 1 = every frame.", low=1)
+    redetect_crops: int = option(2, "Most network crops a lost frame searches, the search around the last "
+                                 "confident box included; under 1 + redetect_windows the frames alternate between "
+                                 "that search and windows. 1 costs what a tracked frame costs, for a live camera "
+                                 "whose rate the tracker only just keeps (recovery is slower); 0 = no cap.", low=0)
     redetect_threshold: float = option(0.5, "Score in [0, 1] a re-detection window must reach to become a "
                                        "candidate, and again to confirm it (score_threshold if higher).",
                                        low=0.0, high=1.0)

@@ -5,7 +5,9 @@ elsewhere in the frame. Long-term trackers (LTMU, SiamRPN++-LT) search the whole
 that costs one network pass per window, so here the windows are searched round-robin, a fixed budget per
 frame, nearest to where the target was lost first, batched with the lost search around the last confident
 box; once the whole frame has been searched, optionally only on every ``redetect_interval``-th frame (a
-long loss then takes less of the live rate; recovery is slower, docs/redetection.md). The best of a
+long loss then takes less of the live rate; recovery is slower, docs/redetection.md). A crop budget caps the
+network passes of a lost frame: with a budget of 1 the frames alternate between the lost search and a window, so
+a lost frame costs what a tracked one does and a live camera's rate holds while re-detecting. The best of a
 frame's crops becomes a candidate when its score passes the threshold; the track resumes only after the
 candidate scores again on the next frame(s), searched as a normal tracking crop around it, so a look-alike
 seen once does not take the track.
@@ -26,6 +28,13 @@ SCALE_LIMIT = 2.0
 """The windows' target size stays within this factor of the size the track started at: a box that grew while
 the tracker drifted onto background would otherwise make the windows too coarse to see the target in."""
 _MASK_STEP = 8  # pixels per cell of the coverage mask
+
+
+def lost_batch(windows: int, crops: int) -> int:
+    """The most crops one lost frame puts through the network: the lost search and ``windows`` windows, within
+    a ``crops`` budget (0: none).
+    """
+    return 1 + windows if not crops else min(crops, 1 + windows)
 
 
 def limit_scale(box: Box, reference: Box, limit: float = SCALE_LIMIT) -> Box:
@@ -64,9 +73,10 @@ class RedetectScan:
     """
 
     def __init__(self, height: int, width: int, box: Box, factor: float, windows_per_frame: int,
-                 interval: int = 1) -> None:
-        if windows_per_frame < 1 or interval < 1:
-            raise ValueError(f"windows_per_frame and interval must be >= 1, got {windows_per_frame}, {interval}")
+                 interval: int = 1, crops: int = 0) -> None:
+        if windows_per_frame < 1 or interval < 1 or crops < 0:
+            raise ValueError(f"windows_per_frame and interval must be >= 1 and crops >= 0, got {windows_per_frame}, "
+                             f"{interval}, {crops}")
         self.height, self.width = height, width
         self.origin = box
         self.target_size = (box[2], box[3])
@@ -76,6 +86,8 @@ class RedetectScan:
         self.centres = centres[np.argsort(np.hypot(*(centres - here).T), kind="stable")]
         self.windows_per_frame = windows_per_frame
         self.interval = interval
+        self.crops = crops
+        self._frames = 0  # lost frames laid out so far
         self._cursor = 0
         self._handed = 0  # windows handed out since the loss began
         self._rest = 0  # frames still to skip before the next windows
@@ -91,16 +103,30 @@ class RedetectScan:
         """Share of the frame searched by the windows since the loss began, in [0, 1]."""
         return float(self._covered.mean())
 
-    def next_sources(self) -> list[Box]:
-        """This frame's windows as target-sized boxes at their centres (``sample_target`` with the factor
-        then crops exactly the window); the cursor wraps, so the frame is searched again and again. After the
-        first full sweep, only every ``interval``-th frame gets windows (the others none), as each window
-        costs a network pass.
+    def frame_sources(self) -> list[Box]:
+        """This lost frame's search boxes: the lost search around ``origin`` and the next windows. Within a
+        ``crops`` budget smaller than both, the lost search takes every other frame and the windows the rest of
+        the budget (0: no budget, both every frame).
         """
+        self._frames += 1
+        if not self.crops or self.crops > self.windows_per_frame:
+            return [self.origin, *self.next_sources()]
+        if self._frames % 2:
+            return [self.origin, *self.next_sources(self.crops - 1)]
+        return self.next_sources(self.crops) or [self.origin]  # a frame resting between sweeps: the lost search
+
+    def next_sources(self, count: int | None = None) -> list[Box]:
+        """The next ``count`` (default ``windows_per_frame``) windows as target-sized boxes at their centres
+        (``sample_target`` with the factor then crops exactly the window); the cursor wraps, so the frame is
+        searched again and again. After the first full sweep, only every ``interval``-th frame gets windows
+        (the others none), as each window costs a network pass.
+        """
+        if count == 0:
+            return []
         if self._rest:
             self._rest -= 1
             return []
-        count = min(self.windows_per_frame, len(self.centres))
+        count = min(self.windows_per_frame if count is None else count, len(self.centres))
         picks = [(self._cursor + k) % len(self.centres) for k in range(count)]
         self._cursor = (self._cursor + count) % len(self.centres)
         self._handed += count

@@ -23,7 +23,7 @@ from mambatrack_ros.model.onnx_parts import use_onnxruntime
 from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
 from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig
-from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale
+from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale, lost_batch
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
 from mambatrack_ros.types import GENERIC_PROMPT, Box, EnhanceMode
@@ -175,7 +175,7 @@ class Tracker:
             scan = self._scan_for(frame) if self._monitor.state is TrackState.REDETECTING else None
             candidate = None if scan is None else scan.candidate
             if self._monitor.state.is_lost and candidate is None:  # wider, no motion prior, and the windows
-                sources = [self._confident_box] if scan is None else [scan.origin, *scan.next_sources()]
+                sources = [self._confident_box] if scan is None else scan.frame_sources()
                 factor, window = cfg.lost_search_factor, None
             else:  # tracking, or confirming a re-detected candidate as if tracking it
                 sources, factor, window = [candidate or self._box], cfg.search_factor, self._window(
@@ -226,10 +226,11 @@ class Tracker:
         try:
             with self._lock, torch.inference_mode():
                 cfg = self._config
+                lost = [box] * lost_batch(cfg.redetect_windows, cfg.redetect_crops)
                 # the enhancer off, then on (as initialize's templates: no dark pass when it never runs)
                 for frame in (bright, dark) if cfg.enhance_mode is not EnhanceMode.NEVER else (bright,):
                     self._search(frame, [box], cfg.search_factor, self._window(self._model.config.feat_size))
-                    self._search(frame, [box] * (1 + cfg.redetect_windows), cfg.lost_search_factor, None)
+                    self._search(frame, lost, cfg.lost_search_factor, None)
         finally:
             self.reset()
 
@@ -374,7 +375,8 @@ class Tracker:
         if self._scan is None:
             origin = limit_scale(self._confident_box, self._start_box)
             self._scan = RedetectScan(frame.shape[0], frame.shape[1], origin, self._config.lost_search_factor,
-                                      self._config.redetect_windows, self._config.redetect_interval)
+                                      self._config.redetect_windows, self._config.redetect_interval,
+                                      self._config.redetect_crops)
         return self._scan
 
     def _window(self, size: int) -> torch.Tensor:
