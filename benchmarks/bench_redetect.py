@@ -1,7 +1,8 @@
 """Global re-detection on generated night flights: AUC, frames to recovery, false recoveries, live rate.
 
     .venv/bin/python benchmarks/bench_redetect.py [--seeds 910000:910008] [--frames 200] [--fps 10] \
-        [--windows 0 2] [--intervals 1 4] [--crops 0 1] [--ablate-language] [--no-out-of-view] [--threads N]
+        [--windows 0 2] [--intervals 1 4] [--crops 0 1] [--score-threshold 0.3] [--ablate-language] \
+        [--no-out-of-view] [--threads N]
 
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
@@ -150,6 +151,8 @@ def main() -> int:
                         help="redetect_crops values (a lost frame's crop budget, 0: none), each with every budget "
                              "above 0")
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
+    parser.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold,
+                        help="score_threshold of every configuration: below it a frame counts as a miss")
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
     parser.add_argument("--ablate-language", action="store_true", help="also each budget with the generic prompt")
     parser.add_argument("--no-out-of-view", action="store_true", help="flights without the look-away")
@@ -169,7 +172,8 @@ def main() -> int:
     model = load_checkpoint(args.checkpoint)
     trackers = {name: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
                                             redetect_interval=k, redetect_crops=c, redetect_threshold=args.threshold,
-                                            redetect_confirm_frames=args.confirm), model=model)
+                                            redetect_confirm_frames=args.confirm,
+                                            score_threshold=args.score_threshold), model=model)
                 for name, n, k, c, _ in configs}
     tallies = {name: Tally() for name, *_ in configs}
     for seed in seeds:
@@ -181,7 +185,8 @@ def main() -> int:
               file=sys.stderr, flush=True)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
-          f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, {threads} threads, "
+          f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, score threshold "
+          f"{args.score_threshold}, {threads} threads, "
           f"load average {load}\n")
     print("| configuration | AUC | vs off (± s.e.) | recovered | median frames to recovery (out of view / canopy) | "
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "
