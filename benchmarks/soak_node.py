@@ -12,10 +12,11 @@ machine's wall clock) and the share of its detections on the square (IoU >= 0.5)
 
 The square moves to and fro across the frame (``--motion smooth``, as a camera sees a target). ``--motion
 jump`` is the loop of the soaks before 2026-12-20: the square jumps back across the frame (576 px at
-1280x720) every 10 frames, which the tracker loses whatever the prompt, so it measures the node while
-re-detecting. Passes (exit 0) when the RSS never grows more than ``--tolerance`` % above its value
-at ``--baseline-after`` s (default: the first minute, or half of a shorter run) and no worker error was
-reported. ``--json`` also writes the figures.
+1280x720) every 10 frames, which the tracker loses whatever the prompt (and then often follows the background).
+For the node's rate while re-detecting, ``--param score_threshold:=0.99`` makes every frame a miss. Passes
+(exit 0) when the RSS never grows more than ``--tolerance`` % above its value at ``--baseline-after`` s
+(default: the first minute, or half of a shorter run) and no worker error was reported. ``--json`` also writes
+the figures.
 """
 from __future__ import annotations
 
@@ -37,7 +38,7 @@ local_dds_environment()  # as the tests: loopback, a domain of its own, the shar
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
-from ros_helpers import NodeProcess, RosClient, moving_square  # noqa: E402
+from ros_helpers import NodeProcess, RosClient, moving_square, moving_square_box  # noqa: E402
 from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
@@ -97,12 +98,6 @@ MOTIONS = {"smooth": [*range(0, 40, 4), *range(36, 0, -4)], "jump": list(range(0
 back in one frame."""
 
 
-def square_box(step: int, width: int, height: int) -> tuple[float, float, float, float]:
-    """Where ``moving_square(step)`` draws the square, in pixels of a ``width`` x ``height`` frame."""
-    sx, sy = width / 320, height / 240
-    return ((60 + 4 * step) * sx, 100 * sy, 40 * sx, 40 * sy)
-
-
 class Camera(threading.Thread):
     """Publishes pre-built frames at ``rate`` Hz, each stamped with the wall clock just before publish, and
     keeps where the square was at each stamp.
@@ -116,7 +111,7 @@ class Camera(threading.Thread):
         self._pub, self._period = publisher, 1.0 / rate
         steps = MOTIONS[motion]
         self._frames = [rgb_to_image(moving_square(i, height, width)) for i in steps]
-        self._boxes = [square_box(i, width, height) for i in steps]
+        self._boxes = [moving_square_box(i, height, width) for i in steps]
         self.truth: dict[int, tuple[float, float, float, float]] = {}  # stamp (ns) -> the square's box
         self.published = 0
         self.stop_event = threading.Event()
@@ -162,7 +157,7 @@ def soak(duration: float, width: int, height: int, rate: float, prompt_every: fl
          report_every: float, baseline_after: float, tolerance_pct: float, log_dir: Path,
          params: tuple[str, ...] = (), motion: str = "smooth") -> SoakResult:
     result = SoakResult(duration, f"{width}x{height}", rate, baseline_after, motion)
-    roi = square_box(0, width, height)
+    roi = moving_square_box(0, height, width)
     node = NodeProcess(["-m", "mambatrack_ros.node", "--ros-args", "-p", "device:=cpu", "-p", "checkpoint:=tiny",
                         "-p", "diagnostics_period:=1.0", *(a for p in params for a in ("-p", p))],
                       log_dir / "soak_node.log")

@@ -207,6 +207,12 @@ def random_checkpoint(directory: Path, preset: str = "tiny", seed: int = 0) -> s
     return str(path)
 
 
+def moving_square_box(i: int, height: int = 240, width: int = 320) -> tuple[float, float, float, float]:
+    """Where ``moving_square(i, height, width)`` draws its square: (x, y, w, h) in pixels of that frame."""
+    sx, sy = width / 320, height / 240
+    return ((60 + 4 * i) * sx, 100 * sy, 40 * sx, 40 * sy)
+
+
 def moving_square(i: int, height: int = 240, width: int = 320) -> "np.ndarray":
     """A textured RGB frame with a bright 40x40 square (at x = 60 + 4i, y = 100 in 320x240 units)."""
     import cv2
@@ -214,8 +220,8 @@ def moving_square(i: int, height: int = 240, width: int = 320) -> "np.ndarray":
 
     rng = np.random.default_rng(7)
     frame = rng.integers(20, 90, (240, 320, 3), dtype=np.uint8)
-    x = 60 + 4 * i
-    frame[100:140, x:x + 40] = (230, 200, 60)
+    x, y, w, h = (int(v) for v in moving_square_box(i))
+    frame[y:y + h, x:x + w] = (230, 200, 60)
     if (height, width) != (240, 320):
         frame = cv2.resize(frame, (width, height), interpolation=cv2.INTER_NEAREST)
     return frame
