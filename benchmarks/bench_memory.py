@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     keep_freed_memory()  # as the node and replay run
     import numpy as np
-    from ros_helpers import moving_square
+    from ros_helpers import moving_square, moving_square_box
 
     from mambatrack_ros.tracking import Tracker, TrackerConfig
 
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     before_loss = after_loss = 0.0
     first_lost_ms: list[float] = []
     for round_ in range(args.rounds):
-        tracker.initialize(frames[0], (240.0, 300.0, 160.0, 120.0))
+        tracker.initialize(frames[0], moving_square_box(0, 720, 1280))
         tracked, lost = [], []
         for i in range(60):
             tracker.update(frames[i % 10])

@@ -38,7 +38,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
-from ros_helpers import NodeProcess, RosClient, moving_square, random_checkpoint  # noqa: E402
+from ros_helpers import NodeProcess, RosClient, moving_square, moving_square_box, random_checkpoint  # noqa: E402
 from sensor_msgs.msg import Image, RegionOfInterest  # noqa: E402
 from vision_msgs.msg import Detection2DArray  # noqa: E402
 
@@ -56,7 +56,7 @@ def load_frames(count: int) -> tuple[list[np.ndarray], tuple[float, float, float
         frames = [np.ascontiguousarray(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)) for p in paths]
         return frames, tuple(float(v) for v in gt), f"{SEQUENCE.name} {frames[0].shape[1]}x{frames[0].shape[0]}"
     frames = [moving_square(i % 40, 720, 1280) for i in range(count)]
-    return frames, (240.0, 300.0, 160.0, 120.0), "synthetic 1280x720"
+    return frames, moving_square_box(0, 720, 1280), "synthetic 1280x720"
 
 
 def checkpoint_for(preset: str, tmp: Path) -> str:
