@@ -153,6 +153,9 @@ def main() -> int:
     parser.add_argument("--threshold", type=float, default=TrackerConfig.redetect_threshold)
     parser.add_argument("--score-threshold", type=float, default=TrackerConfig.score_threshold,
                         help="score_threshold of every configuration: below it a frame counts as a miss")
+    parser.add_argument("--score-relative", type=float, default=TrackerConfig.score_relative,
+                        help="score_relative of every configuration: also a miss under this share of the track's "
+                             "own confident score (0: off)")
     parser.add_argument("--confirm", type=int, default=TrackerConfig.redetect_confirm_frames)
     parser.add_argument("--ablate-language", action="store_true", help="also each budget with the generic prompt")
     parser.add_argument("--no-out-of-view", action="store_true", help="flights without the look-away")
@@ -173,7 +176,8 @@ def main() -> int:
     trackers = {name: Tracker(TrackerConfig(checkpoint=args.checkpoint, device="cpu", redetect_windows=n,
                                             redetect_interval=k, redetect_crops=c, redetect_threshold=args.threshold,
                                             redetect_confirm_frames=args.confirm,
-                                            score_threshold=args.score_threshold), model=model)
+                                            score_threshold=args.score_threshold,
+                                            score_relative=args.score_relative), model=model)
                 for name, n, k, c, _ in configs}
     tallies = {name: Tally() for name, *_ in configs}
     for seed in seeds:
@@ -186,7 +190,7 @@ def main() -> int:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
           f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, score threshold "
-          f"{args.score_threshold}, {threads} threads, "
+          f"{args.score_threshold}, score relative {args.score_relative}, {threads} threads, "
           f"load average {load}\n")
     print("| configuration | AUC | vs off (± s.e.) | recovered | median frames to recovery (out of view / canopy) | "
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "

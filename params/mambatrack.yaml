@@ -16,6 +16,7 @@ mambatrack:
     # Lost target: `lost_frames` consecutive frames under `score_threshold`
     score_threshold: 0.3        # [0, 1]
     lost_frames: 5              # >= 1
+    score_relative: 0.0         # [0, 1], also a miss under this share of the track's own confident score; 0 = off
     # Crops and box (sides as multiples of the target side)
     template_factor: 2.0        # > 0
     search_factor: 4.0          # > 0

@@ -29,6 +29,31 @@ def test_lost_after_n_low_scores_and_recovered_by_one_good_score():
     assert monitor.state == "idle" and monitor.low_score_frames == 0
 
 
+def test_relative_threshold_follows_the_tracks_own_score_level():
+    high = LostMonitor(score_threshold=0.3, lost_frames=2, score_relative=0.6)
+    high.start()
+    assert high.threshold == 0.3  # no found frame yet: the fixed threshold alone
+    for score in (0.8, 0.8, 0.8):
+        assert high.observe(score) == "tracking"
+    assert high.reference == pytest.approx(0.8) and high.threshold == pytest.approx(0.48)
+    # 0.4 passes the fixed threshold but is half the track's level: two of them make it lost
+    assert [str(high.observe(s)) for s in (0.4, 0.4)] == ["tracking", "lost"]
+    assert high.reference == pytest.approx(0.8)  # misses do not pull the reference down
+    assert high.observe(0.45) == "lost" and high.observe(0.5) == "tracking"
+
+    low = LostMonitor(score_threshold=0.3, lost_frames=2, score_relative=0.6)
+    low.start()
+    for score in (0.45, 0.4, 0.4, 0.42):  # a target that scores low stays found at the same 0.4
+        assert low.observe(score) == "tracking"
+    assert low.threshold == 0.3  # 0.6 x its level is under the fixed threshold, which stays the floor
+    low.stop()
+    assert low.reference is None and low.threshold == 0.3
+
+    off = LostMonitor(score_threshold=0.3, lost_frames=2)
+    off.start()
+    assert [str(off.observe(s)) for s in (0.9, 0.35, 0.35)] == ["tracking"] * 3
+
+
 def test_track_state_is_a_string_enum_with_both_spellings():
     assert TrackState.lost is TrackState.LOST and TrackState("tracking") is TrackState.TRACKING
     assert f"{TrackState.IDLE}" == "idle" and TrackState.LOST == "lost"

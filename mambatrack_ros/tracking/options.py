@@ -132,6 +132,9 @@ class TrackerConfig:
     score_threshold: float = option(0.3, "Tracker confidence in [0, 1] below which a frame counts as a miss.",
                                     low=0.0, high=1.0)
     lost_frames: int = option(5, "Consecutive misses after which the target is reported lost.", low=1)
+    score_relative: float = option(0.0, "A frame is also a miss when its score is under this share, in [0, 1], of "
+                                   "the track's own confident score (a running mean of its found frames' "
+                                   "scores); 0 = off, score_threshold alone.", low=0.0, high=1.0)
     template_factor: float = option(2.0, "Template crop side as a multiple of the target side.",
                                     low=0.0, low_open=True)
     search_factor: float = option(4.0, "Search crop side as a multiple of the target side.", low=0.0, low_open=True)

@@ -93,7 +93,7 @@ class Tracker:
         self._device = resolve_device(self._config.device)
         self._model = self._prepare_model(self._config, model)
         self._monitor = LostMonitor(self._config.score_threshold, self._config.lost_frames,
-                                    self._config.redetect_windows > 0)
+                                    self._config.redetect_windows > 0, self._config.score_relative)
         self._scan: RedetectScan | None = None
         self._windows: dict[int, torch.Tensor] = {}
         self._prompt = ""
@@ -190,8 +190,9 @@ class Tracker:
             elif scan is not None:
                 scan.propose(predicted, score, threshold)
                 observed = 0.0
+            found_at = self._monitor.threshold
             state = self._monitor.observe(observed)
-            if observed >= cfg.score_threshold:
+            if observed >= found_at:
                 self._confident_box = predicted
             searched = () if scan is None or candidate is not None else scan.search(sources)
             if state is TrackState.TRACKING:
@@ -264,6 +265,7 @@ class Tracker:
             self._config, self._device, self._model = config, device, model
             self._monitor.score_threshold = config.score_threshold
             self._monitor.lost_frames = config.lost_frames
+            self._monitor.score_relative = config.score_relative
             self._monitor.set_redetect(config.redetect_windows > 0)
             self._scan = None  # its layout and budget came from the old options; the next lost frame starts one
             if not changed:
