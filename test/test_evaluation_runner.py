@@ -9,7 +9,7 @@ import pytest
 
 from mambatrack_ros.datasets.sequences import load_dataset
 from mambatrack_ros.evaluation import cli
-from mambatrack_ros.evaluation.runner import RunOptions, result_path, run_tracker, sequence_seed
+from mambatrack_ros.evaluation.runner import RunOptions, jittered_start, result_path, run_tracker, sequence_seed
 from mambatrack_ros.evaluation.trackers import check_available, parse_tracker_spec
 
 NANO_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "models" / "nanotrack_v2"
@@ -131,6 +131,31 @@ def test_several_darken_seeds_are_pooled_into_their_mean(dataset: Path, tmp_path
     with pytest.raises(SystemExit):  # argparse's usage error, exit status 2
         cli.main(["--dataset", str(dataset), "--tracker", "mil", "--darken-seed", "1,1", "--out", str(out)])
     assert "a seed is given twice" in capsys.readouterr().err
+
+
+def test_jittered_starts_move_up_to_a_pixel_and_are_pooled(dataset: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
+    box = (30.0, 30.0, 20.0, 20.0)
+    moved = [jittered_start(box, seed) for seed in (1, 2)]
+    assert moved[0] == jittered_start(box, 1) != moved[1]  # seeded, and another seed moves it elsewhere
+    for start in moved:
+        assert start != box and max(abs(a - b) for a, b in zip(start, box)) <= 1.0
+    out = tmp_path / "eval"
+    assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--protocol", "both", "--start-jitter", "1,2",
+                     "--out", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "## squares (start jittered, pooled over seeds 1, 2)" in printed
+    assert "## squares (darkened, seed 0; start jittered, seed 1)" in printed
+    scores = {tag: json.loads((out / "report" / tag / "scores.json").read_text())["MIL"]
+              for tag in ("squares-jit1", "squares-jit2", "squares-jit1+2", "squares-dark0-jit1+2")}
+    assert scores["squares-jit1+2"]["overall"]["num_sequences"] == 4
+    assert scores["squares-jit1+2"]["overall"]["auc"] == pytest.approx(
+        (scores["squares-jit1"]["overall"]["auc"] + scores["squares-jit2"]["overall"]["auc"]) / 2)
+    # the runs started from other boxes (MIL's later boxes follow its start), while frame 0 is scored as given
+    runs = [np.loadtxt(result_path(out / "results" / tag, "MIL", "s1"), delimiter=",")
+            for tag in ("squares-jit1", "squares-jit2")]
+    assert not np.array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
 
 
 def test_cli_errors_are_one_line(dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:

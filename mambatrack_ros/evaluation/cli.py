@@ -8,7 +8,9 @@ Example::
 Results land in ``OUT/results/<tag>/<tracker>/<seq>.txt`` (rerunning resumes), reports in
 ``OUT/report/<tag>/``; ``<tag>`` is the dataset name, ``-dark<seed>`` for the darkened-day protocol and
 ``-first<N>`` with ``--max-frames``. With several darkening seeds (``--darken-seed 0,1,2``) each seed has its own
-report and ``<dataset>-dark0+1+2`` pools them. The overall tables are also printed to stdout.
+report and ``<dataset>-dark0+1+2`` pools them. ``--start-jitter 0,1,2`` runs every protocol once per seed from a
+first box moved by up to a pixel (``runner.jittered_start``), tagged ``-jit<seed>``, and pools those too
+(``-jit0+1+2``). The overall tables are also printed to stdout.
 """
 from __future__ import annotations
 
@@ -47,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--darken-seed", type=parse_seeds, default=[0], metavar="SEED[,SEED..]",
                    help="base seed of the darkened-day protocol; several (0,1,2) run it once per seed and add a "
                         "report pooled over them, since one darkening of a small set is one roll of its luck")
+    p.add_argument("--start-jitter", type=parse_seeds, default=[], metavar="SEED[,SEED..]",
+                   help="run each protocol once per seed from a first box moved by up to a pixel per side, and "
+                        "pool them: a deterministic tracker's AUC hangs on rounding, so one run is one roll of it")
     p.add_argument("--sequences", default="", help="comma-separated subset of sequence names")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames of each sequence")
     p.add_argument("--jobs", type=int, default=1, help="sequences tracked in parallel processes")
@@ -60,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``--darken-seed``: one seed or distinct comma-separated seeds."""
+    """``--darken-seed``, ``--start-jitter``: one seed or distinct comma-separated seeds."""
     try:
         seeds = [int(part) for part in text.split(",")]
     except ValueError:
@@ -81,20 +86,27 @@ def _select(sequences: list[Sequence], names: str) -> list[Sequence]:
     return [by_name[n] for n in wanted]
 
 
-def _names(dataset: str, seeds: list[int], max_frames: int | None) -> tuple[str, str]:
-    """(folder tag, report title) of the plain protocol (no seeds), one darkening, or several pooled."""
-    tag = dataset + (f"-dark{'+'.join(map(str, seeds))}" if seeds else "") + (
-        f"-first{max_frames}" if max_frames else "")
-    if not seeds:
-        return tag, dataset
-    listed = ", ".join(map(str, seeds))
-    return tag, f"{dataset} (darkened, {'seed' if len(seeds) == 1 else 'pooled over seeds'} {listed})"
+def _names(dataset: str, seeds: list[int], jitters: list[int], max_frames: int | None) -> tuple[str, str]:
+    """(folder tag, report title) of a protocol: plain (no darkening seeds) or darkened with one seed or several
+    pooled, from the ground truth's first box or from jittered ones (one seed, or several pooled).
+    """
+    def tagged(prefix: str, values: list[int]) -> str:
+        return f"-{prefix}{'+'.join(map(str, values))}" if values else ""
+
+    def seeds_text(values: list[int]) -> str:
+        return f"{'seed' if len(values) == 1 else 'pooled over seeds'} {', '.join(map(str, values))}"
+
+    tag = dataset + tagged("dark", seeds) + tagged("jit", jitters) + (f"-first{max_frames}" if max_frames else "")
+    notes = ([f"darkened, {seeds_text(seeds)}"] if seeds else []) + (
+        [f"start jittered, {seeds_text(jitters)}"] if jitters else [])
+    return tag, dataset + (f" ({'; '.join(notes)})" if notes else "")
 
 
 def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: str, options: RunOptions,
                  args: argparse.Namespace) -> list[TrackerEvaluation]:
     """Run, score and report one protocol; prints its overall table and returns its evaluations."""
-    tag, title = _names(dataset, [] if options.darken_seed is None else [options.darken_seed], options.max_frames)
+    tag, title = _names(dataset, [] if options.darken_seed is None else [options.darken_seed],
+                        [] if options.start_jitter is None else [options.start_jitter], options.max_frames)
     results = args.out / "results" / tag
     evaluations = []
     for spec in specs:
@@ -104,6 +116,20 @@ def run_protocol(sequences: list[Sequence], specs: list[TrackerSpec], dataset: s
         evaluations.append(evaluate_folder(spec.name, folder, sequences, options.max_frames, args.invalid_gt))
     _report(args.out / "report" / tag, title, evaluations)
     return evaluations
+
+
+def run_starts(sequences: list[Sequence], dataset: str, darken_seed: int | None,
+               args: argparse.Namespace) -> list[TrackerEvaluation]:
+    """One protocol from the ground truth's first box, or once per ``--start-jitter`` seed and pooled."""
+    jitters = args.start_jitter or [None]
+    runs = {f"start {jitter}": run_protocol(sequences, args.tracker, dataset, RunOptions(
+        darken_seed=darken_seed, max_frames=args.max_frames, start_jitter=jitter), args) for jitter in jitters}
+    if len(runs) == 1:
+        return next(iter(runs.values()))
+    pooled = pool_runs(runs)
+    tag, title = _names(dataset, [] if darken_seed is None else [darken_seed], args.start_jitter, args.max_frames)
+    _report(args.out / "report" / tag, title, pooled)
+    return pooled
 
 
 def _report(folder: Path, title: str, evaluations: list[TrackerEvaluation]) -> None:
@@ -130,13 +156,11 @@ def main(argv: list[str] | None = None) -> int:
         sequences = _select(load_dataset(args.dataset, args.dataset_name or None), args.sequences)
         dataset = args.dataset_name or args.dataset.resolve().name
         if args.protocol != "darkened":
-            run_protocol(sequences, args.tracker, dataset, RunOptions(max_frames=args.max_frames), args)
+            run_starts(sequences, dataset, None, args)
         if args.protocol != "plain":
-            dark = {f"seed {seed}": run_protocol(sequences, args.tracker, dataset,
-                                                 RunOptions(darken_seed=seed, max_frames=args.max_frames), args)
-                    for seed in args.darken_seed}
+            dark = {f"seed {seed}": run_starts(sequences, dataset, seed, args) for seed in args.darken_seed}
             if len(dark) > 1:
-                tag, title = _names(dataset, args.darken_seed, args.max_frames)
+                tag, title = _names(dataset, args.darken_seed, args.start_jitter, args.max_frames)
                 _report(args.out / "report" / tag, title, pool_runs(dark))
     except (ValueError, FileNotFoundError, RuntimeError, OSError) as exc:
         print(f"mambatrack-eval: error: {exc}", file=sys.stderr)

@@ -31,6 +31,7 @@ from mambatrack_ros.datasets.darken import DarkenConfig, SequenceDarkener
 from mambatrack_ros.datasets.sequences import Sequence, read_boxes
 from mambatrack_ros.evaluation.trackers import SequenceTracker, TrackerSpec, build_tracker, fingerprint
 from mambatrack_ros.runtime_threads import DEFAULT_THREADS
+from mambatrack_ros.types import Box
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,23 @@ class RunOptions:
     """Darkened-day protocol when set; plain frames otherwise."""
     max_frames: int | None = None
     """Only the first N frames of each sequence (quick checks); scoring uses the same prefix."""
+    start_jitter: int | None = None
+    """When set, the seed of a sub-pixel move of each sequence's first box (``jittered_start``)."""
     darken_config: DarkenConfig = DarkenConfig()
+
+
+def jittered_start(box: Box, seed: int) -> Box:
+    """``box`` with x, y, w and h each moved by up to one pixel, drawn from ``seed``.
+
+    Why: a deterministic tracker's result on a sequence hangs chaotically on rounding (the same weights with the
+    stem in torch instead of onnxruntime, 1e-6 apart, move a set's AUC by up to 0.13), so one run is one roll of
+    that luck. A start within an annotation's own pixel of error gives another roll; several, pooled, estimate
+    the AUC a user can expect. A whole pixel, not less, so the OpenCV trackers, which round the box, move too.
+    The scored first frame stays the ground truth's.
+    """
+    dx, dy, dw, dh = np.random.default_rng(seed).uniform(-1.0, 1.0, 4)
+    x, y, w, h = box
+    return (x + dx, y + dy, max(1.0, w + dw), max(1.0, h + dh))
 
 
 def result_path(results_dir: Path, tracker: str, seq: str) -> Path:
@@ -105,7 +122,9 @@ def track_sequence(tracker: SequenceTracker, seq: Sequence, options: RunOptions,
             frame = darkener(frame, i)
         start = time.perf_counter()
         if i == 0:
-            tracker.initialize(frame, seq.init_box, seq.language)
+            start_box = seq.init_box if options.start_jitter is None else jittered_start(
+                seq.init_box, sequence_seed(options.start_jitter, seq.name))
+            tracker.initialize(frame, start_box, seq.language)
             boxes[0] = seq.gt[0]
         else:
             boxes[i] = tracker.update(frame)
