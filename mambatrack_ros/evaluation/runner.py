@@ -48,7 +48,7 @@ class RunOptions:
     max_frames: int | None = None
     """Only the first N frames of each sequence (quick checks); scoring uses the same prefix."""
     start_jitter: int | None = None
-    """When set, the seed of a sub-pixel move of each sequence's first box (``jittered_start``)."""
+    """When set, the seed of a move of up to a pixel of each sequence's first box (``jittered_start``)."""
     darken_config: DarkenConfig = DarkenConfig()
 
 
