@@ -71,7 +71,7 @@ class TrackResult:
     brightness: float = math.nan
     """Mean brightness of the search crop in [0, 1] that the enhancer decision used."""
     low_score_frames: int = 0
-    """Consecutive frames below ``score_threshold`` so far."""
+    """Consecutive misses so far (under ``score_threshold``, or the relative threshold of ``score_relative``)."""
     searched: tuple[Box, ...] = ()
     """Re-detection windows searched this frame, ``(x, y, side, side)`` in frame pixels."""
     coverage: float = 0.0
@@ -190,9 +190,8 @@ class Tracker:
             elif scan is not None:
                 scan.propose(predicted, score, threshold)
                 observed = 0.0
-            found_at = self._monitor.threshold
             state = self._monitor.observe(observed)
-            if observed >= found_at:
+            if self._monitor.low_score_frames == 0:  # the monitor counted this frame found
                 self._confident_box = predicted
             searched = () if scan is None or candidate is not None else scan.search(sources)
             if state is TrackState.TRACKING:
