@@ -23,6 +23,7 @@ mambatrack:
     lost_search_factor: 6.0     # > 0 and >= search_factor: the wider search while lost
     min_box_size: 4.0           # > 0, smallest box side in pixels
     size_rate: 1.0              # share of a predicted box-size change applied per frame, (0, 1]; 1 = undamped
+    size_calibration: 1.0       # [0, 1], reported sizes scaled by (first box / first prediction)^this; 0 = off
     # While lost, search the whole frame: windows per frame (0 = off); a candidate needs redetect_threshold
     # (or score_threshold if higher) and the same again on redetect_confirm_frames more frames
     redetect_windows: 2         # >= 0, windows per frame while lost; 0 = off

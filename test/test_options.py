@@ -17,7 +17,7 @@ YAML = Path(__file__).resolve().parents[1] / "params" / "mambatrack.yaml"
 CHANGED = {"checkpoint": "paper", "preset": "paper", "device": "cpu", "runtime": "torch", "enhance_mode": "never",
            "enhance_threshold": 0.5, "score_threshold": 0.45, "lost_frames": 7, "score_relative": 0.6,
            "template_factor": 2.5, "search_factor": 4.5, "lost_search_factor": 7.0, "min_box_size": 10.0,
-           "size_rate": 0.5,
+           "size_rate": 0.5, "size_calibration": 0.0,
            "redetect_windows": 0, "redetect_interval": 4, "redetect_crops": 1, "redetect_threshold": 0.6,
            "redetect_confirm_frames": 2}
 

@@ -184,7 +184,8 @@ def iou(a, b) -> float:
 
 def spot_tracker(net: ColourSpotNet, **changes) -> Tracker:
     options = {"device": "cpu", "enhance_mode": "never", "lost_frames": 2, "min_box_size": 4.0, "redetect_windows": 0,
-               "redetect_crops": 0, **changes}  # no crop budget unless a test sets one: every window every frame
+               "redetect_crops": 0, "size_calibration": 0.0,  # no crop budget unless a test sets one: every window
+               **changes}  # every frame; no first-frame search (the forwards are counted), and no size bias to undo
     return Tracker(TrackerConfig(**options), model=net)
 
 

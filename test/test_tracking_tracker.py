@@ -38,8 +38,11 @@ def model(checkpoint) -> torch.nn.Module:
 
 
 def make_tracker(model: torch.nn.Module, **changes) -> Tracker:
-    """A CPU tracker on the shared network; the enhancer is off unless a test is about it (it is slow)."""
+    """A CPU tracker on the shared network; the enhancer is off unless a test is about it (it is slow), and so is
+    the size calibration, so that the reported box is the one the next crop is cut around (the crops are checked).
+    """
     changes.setdefault("enhance_mode", "never")
+    changes.setdefault("size_calibration", 0.0)
     return Tracker(TrackerConfig(device="cpu", **changes), model=model)
 
 
@@ -268,3 +271,26 @@ def test_an_injected_model_stays_trainable(checkpoint):
     out = model(torch.rand(1, 3, 128, 128), torch.rand(1, 3, 256, 256))
     out["score_map"].mean().backward()
     assert any(p.grad is not None and bool(p.grad.abs().sum() > 0) for p in model.parameters())
+
+
+@pytest.mark.parametrize("power", [1.0, 0.5])
+def test_size_calibration_rescales_the_reported_box_only(power):
+    """The first frame searched again as a tracked frame is the calibration's own search, so its reported box takes
+    the given size under full calibration and the geometric mean of the given and predicted sizes under half, about
+    the same centre. Later frames are scaled by the same factors, and the track itself (scores, states, the boxes
+    before scaling) is the uncalibrated one's. The shipped weights, so that the prediction lands on the target.
+    """
+    frames, shipped = [scene(120), scene(120), scene(120, 4)], load_checkpoint("tiny")
+    plain, calibrated = make_tracker(shipped), make_tracker(shipped, size_calibration=power)
+    plain.initialize(frames[0], BOX)
+    calibrated.initialize(frames[0], BOX)
+    first = plain.update(frames[1])
+    ratios = [BOX[side] / first.box[side] for side in (2, 3)]
+    assert all(1 / 1.5 < r < 1.5 and abs(r - 1) > 1e-3 for r in ratios), first.box  # a bias, 10x the tolerance
+    pairs = [(first, calibrated.update(frames[1]))] + [(plain.update(f), calibrated.update(f)) for f in frames[2:]]
+    for raw, got in pairs:
+        assert got.score == raw.score and got.state is raw.state
+        for side, ratio in zip((2, 3), ratios):
+            assert got.box[side] == pytest.approx(raw.box[side] * ratio ** power, rel=1e-4)
+            centre = raw.box[side - 2] + raw.box[side] / 2
+            assert got.box[side - 2] + got.box[side] / 2 == pytest.approx(centre, abs=1e-3)

@@ -31,6 +31,10 @@ __all__ = ["OPTIONS", "Option", "TrackerConfig", "add_tracker_arguments", "optio
 
 _TYPES: dict[str, type] = {"str": str, "bool": bool, "int": int, "float": float}
 
+SIZE_CALIBRATION_LIMIT = 1.5
+"""The largest first-frame size correction ``size_calibration`` takes, either way: a larger error is more likely a
+wrong first prediction than a bias."""
+
 
 @dataclasses.dataclass(frozen=True)
 class Option:
@@ -145,6 +149,12 @@ class TrackerConfig:
                                  low=0.0, low_open=True)
     size_rate: float = option(1.0, "Share of the predicted box-size change applied per frame, in (0, 1]; "
                               "1 = OSTrack (no damping).", low=0.0, high=1.0, low_open=True)
+    size_calibration: float = option(1.0, "At start the tracker searches the first frame around the given box and "
+                                     "scales every later reported box's width and height by (given / predicted) to "
+                                     f"this power, each ratio within [1/{SIZE_CALIBRATION_LIMIT:g}, "
+                                     f"{SIZE_CALIBRATION_LIMIT:g}]: the network's size bias on this target, undone "
+                                     "in what it reports (the crops follow its own boxes); 0 = off. Applies from "
+                                     "the next start.", low=0.0, high=1.0)
     redetect_windows: int = option(2, "While lost, windows of the whole frame searched per frame (batched, "
                                    "round-robin, at the last confident scale); 0 = off. The state reads "
                                    "redetecting.", low=0)

@@ -22,7 +22,7 @@ import torch
 from mambatrack_ros.model.onnx_parts import use_onnxruntime
 from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
 from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
-from mambatrack_ros.tracking.options import OPTIONS, TrackerConfig
+from mambatrack_ros.tracking.options import OPTIONS, SIZE_CALIBRATION_LIMIT, TrackerConfig
 from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale, lost_batch
 from mambatrack_ros.tracking.response import decode_response, hann2d
 from mambatrack_ros.tracking.state import LostMonitor, TrackState
@@ -103,7 +103,9 @@ class Tracker:
         self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
         self._box: Box | None = None
         self._confident_box: Box | None = None
+        self._confident_reported: Box | None = None  # as reported: the user's first box, or a calibrated prediction
         self._start_box: Box | None = None
+        self._size_scale = (1.0, 1.0)  # the first frame's width and height correction (size_calibration)
         self._warned_non_finite = False
 
     # --- public API -------------------------------------------------------------------------------------
@@ -148,8 +150,11 @@ class Tracker:
             for domain in (False, True) if cfg.enhance_mode is not EnhanceMode.NEVER else (False,):
                 self._template(domain)  # both here, once, so a dark frame later costs no more
             self._sync()
+            self._size_scale = (1.0, 1.0)
+            if cfg.size_calibration > 0:
+                self._size_scale = self._calibration(frame, box)
             done = time.perf_counter()
-            self._box = self._confident_box = self._start_box = box
+            self._box = self._confident_box = self._start_box = self._confident_reported = box
             self._scan = None
             self._warned_non_finite = False
             self._monitor.start()
@@ -191,8 +196,9 @@ class Tracker:
                 scan.propose(predicted, score, threshold)
                 observed = 0.0
             state = self._monitor.observe(observed)
+            reported = self._reported(predicted, *frame.shape[:2])
             if self._monitor.low_score_frames == 0:  # the monitor counted this frame found
-                self._confident_box = predicted
+                self._confident_box, self._confident_reported = predicted, reported
             searched = () if scan is None or candidate is not None else scan.search(sources)
             if state is TrackState.TRACKING:
                 self._scan = None
@@ -202,9 +208,11 @@ class Tracker:
                 enhanced_crop = _to_uint8_image(found.search[:1]) if enhanced else found.crops[0]
             timings = {**found.timings, "total": (time.perf_counter() - t0) * 1e3}
             timings["post"] = timings["total"] - sum(found.timings[k] for k in ("crop", "enhance", "network"))
-            return TrackResult(box=self._box, score=score, state=state, enhanced=enhanced,
-                               enhanced_crop=enhanced_crop, timings_ms=timings, brightness=found.brightness[0],
-                               low_score_frames=self._monitor.low_score_frames, searched=searched,
+            return TrackResult(box=reported if state is TrackState.TRACKING else self._confident_reported,
+                               score=score, state=state,
+                               enhanced=enhanced, enhanced_crop=enhanced_crop, timings_ms=timings,
+                               brightness=found.brightness[0], low_score_frames=self._monitor.low_score_frames,
+                               searched=searched,
                                coverage=0.0 if self._scan is None else self._scan.coverage,
                                candidate=None if self._scan is None else self._scan.candidate)
 
@@ -334,7 +342,7 @@ class Tracker:
         t0 = time.perf_counter()
         cfg, size = self._config, self._model.config.search_size
         height, width = frame.shape[:2]
-        crops, resize_factors, brightness = [], [], []
+        crops, resize_factors, brightness, raw = [], [], [], []
         for source in sources:
             crop, resize_factor, pad_mask = sample_target(frame, source, factor, size)
             crops.append(crop)
@@ -360,14 +368,42 @@ class Tracker:
             maps = [out[k][i:i + 1] for k in ("score_map", "size_map", "offset_map")]
             (cx, cy, w, h), score = decode_response(*maps, window)
             crop_box = ((cx - 0.5 * w) * size, (cy - 0.5 * h) * size, w * size, h * size)
+            raw.append(map_box_back(crop_box, source, resize_factor, size))
             if all(math.isfinite(v) for v in (score, *crop_box)):
-                predicted = damp_size(map_box_back(crop_box, source, resize_factor, size), source, cfg.size_rate)
+                predicted = damp_size(raw[-1], source, cfg.size_rate)
             else:
                 self._warn_non_finite(score, crop_box)
                 score, predicted = 0.0, source
             results.append((clip_box(predicted, height, width, cfg.min_box_size), score))
         timings = {"crop": (t1 - t0) * 1e3, "enhance": (t2 - t1) * 1e3, "network": (t3 - t2) * 1e3}
-        return _Searched(results, enhanced, brightness, crops, search, timings)
+        return _Searched(results, enhanced, brightness, crops, search, timings, raw)
+
+    def _reported(self, box: Box, height: int, width: int) -> Box:
+        """``box`` in the first box's size convention (``size_calibration``): scaled about its centre, clipped.
+        Only the reported box: the crops are cut around the network's own boxes, since a box made tighter would
+        also make the next search crop smaller and lose fast targets (model card, Training step 19).
+        """
+        if self._size_scale == (1.0, 1.0):
+            return box
+        x, y, w, h = box
+        sw, sh = w * self._size_scale[0], h * self._size_scale[1]
+        return clip_box((x + (w - sw) / 2, y + (h - sh) / 2, sw, sh), height, width, self._config.min_box_size)
+
+    def _calibration(self, frame: np.ndarray, box: Box) -> tuple[float, float]:
+        """``size_calibration``'s width and height factors: the given box over the one the network predicts
+        searching the first frame around it as a tracked frame, each within SIZE_CALIBRATION_LIMIT either way and
+        raised to the option's power; none when the predicted centre misses the given box (the network found
+        something else there, so its size says nothing of its bias).
+        """
+        found = self._search(frame, [box], self._config.search_factor, self._window(self._model.config.feat_size))
+        px, py, pw, ph = found.raw[0]
+        x, y, w, h = box
+        if not (pw > 0 and ph > 0 and x <= px + pw / 2 <= x + w and y <= py + ph / 2 <= y + h):
+            log.info("size calibration skipped: the first frame's predicted box %s misses the given %s",
+                     found.raw[0], box)
+            return 1.0, 1.0
+        power, limit = self._config.size_calibration, SIZE_CALIBRATION_LIMIT
+        return (min(max(w / pw, 1 / limit), limit) ** power, min(max(h / ph, 1 / limit), limit) ** power)
 
     def _scan_for(self, frame: np.ndarray) -> RedetectScan:
         """The scan of this loss, laid out on its first frame from the frame and the last confident box (its
@@ -401,6 +437,8 @@ class _Searched:
     crops: list[np.ndarray]
     search: torch.Tensor
     timings: dict[str, float]
+    raw: list[Box]
+    """Each crop's predicted box in frame pixels before damping and clipping."""
 
 
 def _check_in_frame(box: Box, height: int, width: int) -> Box:
