@@ -89,3 +89,18 @@ def test_an_eval_spec_takes_every_option_but_the_checkpoint() -> None:
         parse_tracker_spec("mambatrack,checkpoint=paper")
     with pytest.raises(ValueError, match="size_rate must be a number in \\(0, 1\\], got 2.0"):
         parse_tracker_spec("mambatrack,size_rate=2")
+
+
+def test_the_readme_table_gives_every_tracker_option_its_default() -> None:
+    """The README's tracker-parameter table is written by hand: each row's defaults must be the options' own."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("| parameter | default | what |", 1)[1].split("\n\n", 1)[0]
+    documented = {}
+    for line in table.splitlines()[2:]:
+        names, defaults = (cell.strip() for cell in line.strip("|").split("|")[:2])
+        names, defaults = [n.strip(" `") for n in names.split(",")], [d.strip(" `") for d in defaults.split(",")]
+        assert len(names) == len(defaults), line
+        documented.update(zip(names, (yaml.safe_load(d) if d != '""' else "" for d in defaults)))
+    assert set(documented) == set(OPTIONS)
+    for name, opt in OPTIONS.items():
+        assert documented[name] == opt.default, (name, documented[name], opt.default)
