@@ -305,6 +305,8 @@ def test_diagnostics_report_state_rate_latency_drops_device(harness):
     assert status.level == "ok" and status.hardware_id == "cpu"
     for key in ("rate_hz", "frames_dropped", "frames_processed", "enhancer", "device", "track_id", "prompt"):
         assert key in status.values
+    width, height = (float(v) for v in status.values["size_scale"].split(" x "))  # size_calibration's factors
+    assert 1 / 1.5 <= width <= 1.5 and 1 / 1.5 <= height <= 1.5
     assert int(status.values["frames_processed"]) > 0 and float(status.values["latency_ms_mean"]) > 0
 
 

@@ -282,11 +282,12 @@ def test_size_calibration_rescales_the_reported_box_only(power):
     """
     frames, shipped = [scene(120), scene(120), scene(120, 4)], load_checkpoint("tiny")
     plain, calibrated = make_tracker(shipped), make_tracker(shipped, size_calibration=power)
-    plain.initialize(frames[0], BOX)
-    calibrated.initialize(frames[0], BOX)
+    assert plain.initialize(frames[0], BOX).size_scale == (1.0, 1.0)
+    start = calibrated.initialize(frames[0], BOX)
     first = plain.update(frames[1])
     ratios = [BOX[side] / first.box[side] for side in (2, 3)]
     assert all(1 / 1.5 < r < 1.5 and abs(r - 1) > 1e-3 for r in ratios), first.box  # a bias, 10x the tolerance
+    assert start.size_scale == pytest.approx([r ** power for r in ratios], rel=1e-4)
     pairs = [(first, calibrated.update(frames[1]))] + [(plain.update(f), calibrated.update(f)) for f in frames[2:]]
     for raw, got in pairs:
         assert got.score == raw.score and got.state is raw.state

@@ -111,6 +111,7 @@ class MambaTrackNode(LifecycleNode):
         self._last_score: float | None = None
         self._last_enhanced = False
         self._last_search = (0, 0.0)  # (frames lost, share of the frame re-detection has searched)
+        self._last_size_scale = (1.0, 1.0)  # the track's size_calibration factors (width, height)
         self._threads = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
@@ -354,6 +355,7 @@ class MambaTrackNode(LifecycleNode):
             "prompt": self._pipeline.prompt, "score": "" if self._last_score is None else self._last_score,
             "enhancer": "on" if self._last_enhanced else "off", "device": self._pipeline.device,
             "frames_lost": self._last_search[0], "redetect_coverage": self._last_search[1],
+            "size_scale": "{:.3f} x {:.3f}".format(*self._last_size_scale),
             "rate_hz": window.processed / window.seconds if window.seconds > 0 else 0.0,
             "input_rate_hz": window.received / window.seconds if window.seconds > 0 else 0.0,
             "latency_ms_mean": sum(lat) / len(lat) if lat else "",
@@ -420,7 +422,11 @@ class MambaTrackNode(LifecycleNode):
         result = out.result
         state = TrackState.IDLE if result is None else result.state
         if out.started:
-            self.get_logger().info(f"track {out.track_id} started at {tuple(round(v, 1) for v in result.box)}")
+            width, height = result.size_scale
+            calibrated = "" if result.size_scale == (1.0, 1.0) else (
+                f"; reported sizes x{width:.2f} wide, x{height:.2f} tall (size_calibration)")
+            self.get_logger().info(f"track {out.track_id} started at {tuple(round(v, 1) for v in result.box)}"
+                                   f"{calibrated}")
         elif state is not self._last_state:
             self.get_logger().info(f"track {out.track_id}: {self._last_state} -> {state}")
         self._last_state = state
@@ -428,3 +434,4 @@ class MambaTrackNode(LifecycleNode):
         self._last_enhanced = bool(result is not None and result.enhanced)
         lost = result is not None and result.state.is_lost
         self._last_search = (result.low_score_frames, result.coverage) if lost else (0, 0.0)
+        self._last_size_scale = (1.0, 1.0) if result is None else result.size_scale

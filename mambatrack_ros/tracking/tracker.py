@@ -78,6 +78,8 @@ class TrackResult:
     """Share of the frame the re-detection windows have searched since the target was lost, in [0, 1]."""
     candidate: Box | None = None
     """A re-detected box awaiting confirmation on the next frame(s), if any."""
+    size_scale: tuple[float, float] = (1.0, 1.0)
+    """The width and height factors ``size_calibration`` found at this track's start and applies to ``box``."""
 
 
 class Tracker:
@@ -162,7 +164,7 @@ class Tracker:
                        "post": 0.0, "total": (done - start) * 1e3}
             return TrackResult(box=clip_box(box, frame.shape[0], frame.shape[1], cfg.min_box_size), score=1.0,
                                state=self._monitor.state, enhanced=enhanced, enhanced_crop=None,
-                               timings_ms=timings, brightness=brightness)
+                               timings_ms=timings, brightness=brightness, size_scale=self._size_scale)
 
     def set_prompt(self, prompt: str) -> None:
         """Change the language prompt: encoded once here, reused every frame; the template is kept."""
@@ -214,7 +216,8 @@ class Tracker:
                                brightness=found.brightness[0], low_score_frames=self._monitor.low_score_frames,
                                searched=searched,
                                coverage=0.0 if self._scan is None else self._scan.coverage,
-                               candidate=None if self._scan is None else self._scan.candidate)
+                               candidate=None if self._scan is None else self._scan.candidate,
+                               size_scale=self._size_scale)
 
     def warm_up(self) -> None:
         """Run the network at each batch size a track uses, enhancer off and on, then go back to ``idle``.
