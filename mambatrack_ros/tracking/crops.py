@@ -109,6 +109,11 @@ def map_box_back(crop_box: Box, source_box: Box, resize_factor: float, output_si
     )
 
 
+def resized(box: Box, width: float, height: float) -> Box:
+    """``box`` with a new width and height about the same centre."""
+    return (box[0] + (box[2] - width) / 2.0, box[1] + (box[3] - height) / 2.0, width, height)
+
+
 def damp_size(box: Box, previous: Box, rate: float) -> Box:
     """Keep ``box``'s centre but apply only ``rate`` of its size change, geometrically (SiamRPN's size ``lr``).
 
@@ -117,10 +122,7 @@ def damp_size(box: Box, previous: Box, rate: float) -> Box:
     """
     if rate >= 1.0:
         return box
-    cx, cy = box[0] + box[2] / 2, box[1] + box[3] / 2
-    w = previous[2] * (box[2] / previous[2]) ** rate
-    h = previous[3] * (box[3] / previous[3]) ** rate
-    return (cx - w / 2, cy - h / 2, w, h)
+    return resized(box, previous[2] * (box[2] / previous[2]) ** rate, previous[3] * (box[3] / previous[3]) ** rate)
 
 
 def clip_box(box: Box, height: int, width: int, min_size: float = 10.0) -> Box:

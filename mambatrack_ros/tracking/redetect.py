@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from mambatrack_ros.tracking.crops import resized
 from mambatrack_ros.types import Box
 
 OVERLAP = 1.0 / 3.0
@@ -41,8 +42,7 @@ def limit_scale(box: Box, reference: Box, limit: float = SCALE_LIMIT) -> Box:
     """``box`` about its centre, scaled so its side ``sqrt(w * h)`` is within ``limit`` x ``reference``'s."""
     side, ref = math.sqrt(box[2] * box[3]), math.sqrt(reference[2] * reference[3])
     scale = min(max(side, ref / limit), ref * limit) / side
-    w, h = box[2] * scale, box[3] * scale
-    return (box[0] + (box[2] - w) / 2.0, box[1] + (box[3] - h) / 2.0, w, h)
+    return resized(box, box[2] * scale, box[3] * scale)
 
 
 def window_centres(height: int, width: int, side: float, overlap: float = OVERLAP) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from mambatrack_ros.model.onnx_parts import use_onnxruntime
-from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, sample_target, validate_box
+from mambatrack_ros.tracking.crops import clip_box, damp_size, map_box_back, resized, sample_target, validate_box
 from mambatrack_ros.tracking.gating import crop_brightness, should_enhance
 from mambatrack_ros.tracking.options import OPTIONS, SIZE_CALIBRATION_LIMIT, TrackerConfig
 from mambatrack_ros.tracking.redetect import RedetectScan, limit_scale, lost_batch
@@ -152,9 +152,7 @@ class Tracker:
             for domain in (False, True) if cfg.enhance_mode is not EnhanceMode.NEVER else (False,):
                 self._template(domain)  # both here, once, so a dark frame later costs no more
             self._sync()
-            self._size_scale = (1.0, 1.0)
-            if cfg.size_calibration > 0:
-                self._size_scale = self._calibration(frame, box)
+            self._size_scale = self._calibration(frame, box) if cfg.size_calibration > 0 else (1.0, 1.0)
             done = time.perf_counter()
             self._box = self._confident_box = self._start_box = self._confident_reported = box
             self._scan = None
@@ -388,9 +386,8 @@ class Tracker:
         """
         if self._size_scale == (1.0, 1.0):
             return box
-        x, y, w, h = box
-        sw, sh = w * self._size_scale[0], h * self._size_scale[1]
-        return clip_box((x + (w - sw) / 2, y + (h - sh) / 2, sw, sh), height, width, self._config.min_box_size)
+        scaled = resized(box, box[2] * self._size_scale[0], box[3] * self._size_scale[1])
+        return clip_box(scaled, height, width, self._config.min_box_size)
 
     def _calibration(self, frame: np.ndarray, box: Box) -> tuple[float, float]:
         """``size_calibration``'s width and height factors: the given box over the one the network predicts
