@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_redetect.py [--seeds 910000:910008] [--frames 200] [--fps 10] \
         [--windows 0 2] [--intervals 1 4] [--crops 0 1] [--score-threshold 0.3] [--size-calibration 1] \
-        [--ablate-language] [--no-out-of-view] [--threads N]
+        [--lost-frames 5] [--ablate-language] [--no-out-of-view] [--threads N]
 
 Each flight (640x360, vehicle, 3 look-alikes, the canopy, and with ``--no-out-of-view`` absent a look-away
 of 20 frames: ground truth NaN while the target is out of view) is tracked from its first box with the
@@ -156,6 +156,8 @@ def main() -> int:
     parser.add_argument("--score-relative", type=float, default=TrackerConfig.score_relative,
                         help="score_relative of every configuration: also a miss under this share of the track's "
                              "own confident score (0: off)")
+    parser.add_argument("--lost-frames", type=int, default=TrackerConfig.lost_frames,
+                        help="lost_frames of every configuration: consecutive misses that declare a loss")
     parser.add_argument("--size-calibration", type=float, default=TrackerConfig.size_calibration,
                         help="size_calibration of every configuration: the reported box scaled by the first "
                              "frame's size error to this power (0: off, the reports before 2026-12-22)")
@@ -180,7 +182,7 @@ def main() -> int:
                                             redetect_interval=k, redetect_crops=c, redetect_threshold=args.threshold,
                                             redetect_confirm_frames=args.confirm,
                                             score_threshold=args.score_threshold,
-                                            score_relative=args.score_relative,
+                                            score_relative=args.score_relative, lost_frames=args.lost_frames,
                                             size_calibration=args.size_calibration), model=model)
                 for name, n, k, c, _ in configs}
     tallies = {name: Tally() for name, *_ in configs}
@@ -194,7 +196,8 @@ def main() -> int:
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
           f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, score threshold "
-          f"{args.score_threshold}, score relative {args.score_relative}, size calibration "
+          f"{args.score_threshold}, score relative {args.score_relative}, lost frames {args.lost_frames}, "
+          f"size calibration "
           f"{args.size_calibration}, {threads} threads, "
           f"load average {load}\n")
     print("| configuration | AUC | vs off (± s.e.) | recovered | median frames to recovery (out of view / canopy) | "
