@@ -155,6 +155,29 @@ def test_enhancer_steps_lower_l1_and_scores_compare_to_gamma(tmp_path):
     assert scores["psnr_gamma"] > scores["psnr_input"]
 
 
+def test_enhancer_feature_term_trains_the_enhancer_only_and_keeps_the_stem_statistics():
+    torch.manual_seed(0)
+    model = build_model(get_preset("tiny"))
+    rng = np.random.default_rng(1)
+    day = [cv2.GaussianBlur(rng.integers(0, 255, (300, 300, 3), dtype=np.uint8), (9, 9), 0) for _ in range(2)]
+    batch = torch.utils.data.default_collate([EnhancerPairs(EnhancerData(day, []), size=64, seed=0)[i]
+                                              for i in range(2)])
+    model.requires_grad_(False)
+    model.mlle.requires_grad_(True)
+    model.train()
+    stats = {k: v.clone() for k, v in model.backbone.stem.state_dict().items()}
+    objective = EnhancerObjective(model, feature_weight=2.0)
+    loss, parts = objective(batch)
+    assert {"l1", "feature"} <= parts.keys() and parts["feature"] > 0
+    assert float(loss) == pytest.approx(parts["l1"] + 2.0 * parts["feature"], rel=1e-5)
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mlle.parameters())
+    assert all(p.grad is None for p in model.backbone.parameters())
+    after = model.backbone.stem.state_dict()
+    assert all(torch.equal(stats[k], after[k]) for k in stats)  # BatchNorm running stats untouched
+    assert set(EnhancerObjective(model)(batch)[1]) == {"l1"}  # weight 0: stage 1 as before
+
+
 def test_enhancer_contact_sheet_has_three_views_per_photo():
     from mambatrack_ros.training.enhancer_stage import contact_sheet
 

@@ -73,6 +73,9 @@ def parser() -> argparse.ArgumentParser:
     _common(enh, "enhancer")
     enh.add_argument("--crop", type=int, default=128, help="training crop side")
     enh.add_argument("--val-pairs", type=int, default=48, help="held-out pairs scored by PSNR / SSIM")
+    enh.add_argument("--feature-weight", type=float, default=0.0,
+                     help="weight of the stem-feature term: the frozen stem of --init reads the enhanced crop as "
+                          "it reads the normal-light one (0 = L1 only, as stage 1 always was)")
     enh.add_argument("--mild-prob", type=float, default=0.2,
                      help="share of barely darkened pairs (keeps well-lit regions unchanged)")
     trk = sub.add_parser("tracker", help="stage 2: the tracker (L1 5, GIoU 2, focal 1.5)")
@@ -219,7 +222,7 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
         validate = (lambda m: stage1.image_scores(pairs, lambda ims: stage1.enhance_uint8(m, ims, d.device))
                     ) if pairs else None
         pairs_ds = stage1.EnhancerPairs(train, size=args.crop, seed=cfg.seed, mild_prob=args.mild_prob)
-        return Stage(model, stage1.EnhancerObjective(model), pairs_ds,
+        return Stage(model, stage1.EnhancerObjective(model, args.feature_weight), pairs_ds,
                      validate, "psnr_enhancer")
     return build
 

@@ -1,4 +1,5 @@
-"""Stage 1: the low-light enhancer (MLLE), L1 between its output and the normal-light image.
+"""Stage 1: the low-light enhancer (MLLE), L1 between its output and the normal-light image, optionally with
+the frozen stem's features of the two pulled together.
 
 Pairs are darkened-day crops (the seeded simulation of `datasets.darken` applied to real daylight frames)
 and, when given, LOL-style captured pairs. Held-out pairs score PSNR / SSIM against per-image gamma
@@ -88,15 +89,30 @@ class EnhancerPairs(Dataset):
 
 
 class EnhancerObjective(nn.Module):
-    def __init__(self, model: MambaTrack):
+    """L1 to the normal-light crop and, with ``feature_weight`` > 0, the tracker's own stem reading the enhanced
+    crop as it reads the normal-light one (1 - cosine per position of the stride-16 maps; the stem is frozen and
+    kept in eval mode, so its BatchNorm statistics stay the tracker's). Why: the tracker reads the enhancer's
+    output, and a crop close in pixels can still be far in the features the tracker matches (UDAT adapts a day
+    tracker to night on features, not pixels).
+    """
+
+    def __init__(self, model: MambaTrack, feature_weight: float = 0.0):
         super().__init__()
         self.model = model
+        self.feature_weight = feature_weight
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
         device = next(self.model.parameters()).device
         out = self.model.enhance(batch["low"].to(device))
-        loss = nn.functional.l1_loss(out, batch["normal"].to(device))
-        return loss, {"l1": float(loss.detach())}
+        l1 = nn.functional.l1_loss(out, batch["normal"].to(device))
+        if self.feature_weight <= 0:
+            return l1, {"l1": float(l1.detach())}
+        stem = self.model.backbone.stem.eval()
+        with torch.no_grad():
+            target = stem(batch["normal"].to(device))
+        feature = (1.0 - nn.functional.cosine_similarity(stem(out), target, dim=1)).mean()
+        loss = l1 + self.feature_weight * feature
+        return loss, {"l1": float(l1.detach()), "feature": float(feature.detach())}
 
 
 def held_out_pairs(data: EnhancerData, count: int, size: int = 256, seed: int = 12345) -> list[tuple[np.ndarray,
