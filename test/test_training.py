@@ -25,7 +25,7 @@ from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, param_groups, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
 from mambatrack_ros.training.sources import Clip, ClipSource
-from mambatrack_ros.training.tracker_stage import TrackerObjective, train_only
+from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, train_only
 from mambatrack_ros.training.validation import load_val_clips, validate_sets
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,6 +139,20 @@ def test_train_only_changes_the_named_part_alone():
         "the box branch is a pretrained part, at the stem's rate"
     with pytest.raises(ValueError, match="boxes not a part of this model"):
         train_only(small_model(), ["boxes"])
+
+
+def test_train_only_mlle_learns_the_enhancer_from_the_tracking_loss():
+    """``--train-only mlle`` with the enhancer in the loop: the loss reaches the enhancer, nothing else changes."""
+    model = small_model()
+    freeze_for_stage2(model)  # as the stage builds it: the enhancer frozen first
+    train_only(model, ["mlle"])
+    model.train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    batch = torch.utils.data.default_collate([pairs()[i] for i in range(4)])
+    batch["brightness"] = torch.zeros(4)  # every pair dark: each goes through the enhancer
+    optimise(TrackerObjective(model, enhance_prob=1.0), batch, steps=2, lr=2e-3)
+    changed = {k for k, v in model.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("mlle.") for k in changed), sorted(changed)[:5]
 
 
 def test_backbone_gets_the_lower_learning_rate():

@@ -1,8 +1,9 @@
 """Stage 2: the tracker, on template/search pairs, with the paper's losses (L1 5, GIoU 2, focal 1.5).
 
-The enhancer stays frozen here (it is trained in stage 1). With `enhance_prob` > 0, pairs whose search crop
-the runtime would enhance (`enhance_mode=auto`: brightness below the tracker's threshold) go through it
-with that probability, so the tracker learns the enhanced look the node feeds it as well as the raw one.
+The enhancer stays frozen here (it is trained in stage 1) unless `--train-only` names it. With `enhance_prob` > 0,
+pairs whose search crop the runtime would enhance (`enhance_mode=auto`: brightness below the tracker's threshold)
+go through it with that probability, so the tracker learns the enhanced look the node feeds it as well as the raw
+one; an enhancer that trains then learns from the tracking loss through the frozen rest.
 """
 from __future__ import annotations
 
@@ -27,17 +28,18 @@ def freeze_for_stage2(model: MambaTrack) -> None:
 
 
 def train_only(model: MambaTrack, parts: list[str]) -> None:
-    """Freeze everything but the named children of ``model`` (e.g. ``box``), so a new part learns on a
-    validated network without changing it: the frozen parts' BatchNorms keep their statistics in training too.
+    """Train the named children of ``model`` (e.g. ``box``, or ``mlle``, frozen otherwise) and freeze the rest, so a
+    part learns on a validated network without changing it: the frozen parts' BatchNorms keep their statistics in
+    training too.
     """
     children = dict(model.named_children())
     unknown = sorted(set(parts) - set(children))
     if unknown:
         raise ValueError(f"--train-only: {', '.join(unknown)} not a part of this model (parts: {', '.join(children)})")
     for name, child in children.items():
+        child.requires_grad_(name in parts)
         if name in parts:
             continue
-        child.requires_grad_(False)
         for module in child.modules():
             if isinstance(module, nn.modules.batchnorm._BatchNorm):
                 module.register_forward_pre_hook(_in_eval)
@@ -93,7 +95,8 @@ class TrackerObjective(nn.Module):
     def maybe_enhance(self, images: torch.Tensor, pick: torch.Tensor) -> torch.Tensor:
         if not pick.any():
             return images
-        with torch.no_grad():
+        trains = torch.is_grad_enabled() and any(p.requires_grad for p in self.model.mlle.parameters())
+        with torch.set_grad_enabled(trains):  # the tracking loss reaches the enhancer only when it trains
             out = images.clone()
             out[pick] = self.model.enhance(images[pick]).clamp(0, 1)
         return out
