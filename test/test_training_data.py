@@ -169,7 +169,7 @@ def test_enhancer_feature_term_trains_the_enhancer_only_and_keeps_the_stem_stati
     objective = EnhancerObjective(model, feature_weight=2.0)
     loss, parts = objective(batch)
     assert {"l1", "feature"} <= parts.keys() and parts["feature"] > 0
-    assert float(loss) == pytest.approx(parts["l1"] + 2.0 * parts["feature"], rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(parts["l1"] + 2.0 * parts["feature"], rel=1e-5)
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.mlle.parameters())
     assert all(p.grad is None for p in model.backbone.parameters())
