@@ -178,6 +178,14 @@ def test_enhancer_feature_term_trains_the_enhancer_only_and_keeps_the_stem_stati
     assert set(EnhancerObjective(model)(batch)[1]) == {"l1"}  # weight 0: stage 1 as before
 
 
+def test_enhancer_feature_term_without_a_tracker_to_read_is_refused(tmp_path):
+    from mambatrack_ros.training.cli import main
+
+    cv2.imwrite(str(tmp_path / "0001.jpg"), np.full((64, 64, 3), 90, np.uint8))
+    with pytest.raises(SystemExit, match="--feature-weight needs --init"):
+        main(["enhancer", "--out", str(tmp_path / "run"), "--feature-weight", "1", "--data", f"day={tmp_path}"])
+
+
 def test_enhancer_contact_sheet_has_three_views_per_photo():
     from mambatrack_ros.training.enhancer_stage import contact_sheet
 

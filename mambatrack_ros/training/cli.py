@@ -203,6 +203,9 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
     specs = [data_spec.parse_spec(s, data_spec.ENHANCER_KINDS) for s in cfg.data]
     if not specs:
         raise SystemExit("mambatrack-train enhancer: give at least one --data day=PATH or --data lol=PATH")
+    if args.feature_weight > 0 and not cfg.init:
+        raise SystemExit("mambatrack-train enhancer: --feature-weight needs --init, the tracker whose stem reads "
+                         "the crops")
     train, val = stage1.EnhancerData([], []), stage1.EnhancerData([], [])
     for spec in specs:
         if spec.kind == "day":
