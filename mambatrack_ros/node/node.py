@@ -107,11 +107,8 @@ class MambaTrackNode(LifecycleNode):
         self._endpoints: list = []  # what activate created and deactivate destroys
         self._image_subs: list = []
         self._diag_timer = None
-        self._last_state = TrackState.IDLE
-        self._last_score: float | None = None
         self._last_enhanced = False
-        self._last_search = (0, 0.0)  # (frames lost, share of the frame re-detection has searched)
-        self._last_size_scale = (1.0, 1.0)  # the track's size_calibration factors (width, height)
+        self._forget_track()
         self._threads = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
@@ -184,7 +181,7 @@ class MambaTrackNode(LifecycleNode):
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Free the model; pending commands go with it."""
         self._pipeline, self._settings, self._mailbox = None, None, Mailbox()
-        self._last_state, self._last_score, self._last_search = TrackState.IDLE, None, (0, 0.0)
+        self._forget_track()
         if self._managed:
             self.get_logger().info("cleaned up: model freed")
         return TransitionCallbackReturn.SUCCESS
@@ -393,10 +390,17 @@ class MambaTrackNode(LifecycleNode):
             if suppressed is not None:
                 self.get_logger().error(f"worker error (node keeps running): {text}\n{traceback.format_exc()}")
 
+    def _forget_track(self) -> None:
+        """The last frame's track figures for /diagnostics, back to idle (start, reset, cleanup)."""
+        self._last_state: TrackState = TrackState.IDLE
+        self._last_score: float | None = None
+        self._last_search = (0, 0.0)  # (frames lost, share of the frame re-detection has searched)
+        self._last_size_scale = (1.0, 1.0)  # the track's size_calibration factors (width, height)
+
     def _apply_commands(self, work: Work) -> None:
         if work.reset:
             self._pipeline.reset()
-            self._last_state, self._last_score, self._last_search = TrackState.IDLE, None, (0, 0.0)
+            self._forget_track()
         if work.prompt is not None and self._pipeline.on_prompt(work.prompt):
             self.get_logger().info(f"prompt set: {self._pipeline.prompt!r}")
         if work.roi is not None:
