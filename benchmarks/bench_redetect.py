@@ -197,8 +197,7 @@ def main() -> int:
     print(f"{len(seeds)} flights ({args.seeds}, {args.frames} frames at {args.fps:g} fps, out of view: "
           f"{not args.no_out_of_view}), threshold {args.threshold}, confirm {args.confirm}, score threshold "
           f"{args.score_threshold}, score relative {args.score_relative}, lost frames {args.lost_frames}, "
-          f"size calibration "
-          f"{args.size_calibration}, {threads} threads, "
+          f"size calibration {args.size_calibration}, {threads} threads, "
           f"load average {load}\n")
     print("| configuration | AUC | vs off (± s.e.) | recovered | median frames to recovery (out of view / canopy) | "
           "false recoveries (on a look-alike) | candidates target / look-alike / elsewhere | ms tracking | "

@@ -24,6 +24,7 @@ from mambatrack_ros.training.enhancer_stage import (
 )
 from mambatrack_ros.training.image_metrics import gamma_correct, psnr, ssim
 from mambatrack_ros.training.sources import PatchSource, pick_prompt
+from mambatrack_ros.training.tracker_stage import train_only
 from mambatrack_ros.types import GENERIC_PROMPT
 
 
@@ -162,8 +163,7 @@ def test_enhancer_feature_term_trains_the_enhancer_only_and_keeps_the_stem_stati
     day = [cv2.GaussianBlur(rng.integers(0, 255, (300, 300, 3), dtype=np.uint8), (9, 9), 0) for _ in range(2)]
     batch = torch.utils.data.default_collate([EnhancerPairs(EnhancerData(day, []), size=64, seed=0)[i]
                                               for i in range(2)])
-    model.requires_grad_(False)
-    model.mlle.requires_grad_(True)
+    train_only(model, ["mlle"])  # as the stage builds it
     model.train()
     stats = {k: v.clone() for k, v in model.backbone.stem.state_dict().items()}
     objective = EnhancerObjective(model, feature_weight=2.0)

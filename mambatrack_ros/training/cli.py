@@ -220,8 +220,7 @@ def enhancer_stage(args: argparse.Namespace, cfg: TrainConfig):
 
     def build(resumed: nn.Module | None, d: Dist) -> Stage:
         model = _initial_model(cfg, resumed, d.device)
-        model.requires_grad_(False)
-        model.mlle.requires_grad_(True)
+        train_only(model, ["mlle"])  # the rest frozen with its statistics: --feature-weight runs the stem
         validate = (lambda m: stage1.image_scores(pairs, lambda ims: stage1.enhance_uint8(m, ims, d.device))
                     ) if pairs else None
         pairs_ds = stage1.EnhancerPairs(train, size=args.crop, seed=cfg.seed, mild_prob=args.mild_prob)

@@ -90,10 +90,10 @@ class EnhancerPairs(Dataset):
 
 class EnhancerObjective(nn.Module):
     """L1 to the normal-light crop and, with ``feature_weight`` > 0, the tracker's own stem reading the enhanced
-    crop as it reads the normal-light one (1 - cosine per position of the stride-16 maps; the stem is frozen and
-    kept in eval mode, so its BatchNorm statistics stay the tracker's). Why: the tracker reads the enhancer's
-    output, and a crop close in pixels can still be far in the features the tracker matches (UDAT adapts a day
-    tracker to night on features, not pixels).
+    crop as it reads the normal-light one (1 - cosine per position of the stride-16 maps; the stage freezes the
+    stem with ``tracker_stage.train_only``, so its BatchNorm statistics stay the tracker's). Why: the tracker reads
+    the enhancer's output, and a crop close in pixels can still be far in the features the tracker matches (UDAT
+    adapts a day tracker to night on features, not pixels).
     """
 
     def __init__(self, model: MambaTrack, feature_weight: float = 0.0):
@@ -107,7 +107,7 @@ class EnhancerObjective(nn.Module):
         l1 = nn.functional.l1_loss(out, batch["normal"].to(device))
         if self.feature_weight <= 0:
             return l1, {"l1": float(l1.detach())}
-        stem = self.model.backbone.stem.eval()
+        stem = self.model.backbone.stem
         with torch.no_grad():
             target = stem(batch["normal"].to(device))
         feature = (1.0 - nn.functional.cosine_similarity(stem(out), target, dim=1)).mean()
