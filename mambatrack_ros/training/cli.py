@@ -33,6 +33,7 @@ from mambatrack_ros.training.distill import StemDistillation
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset
 from mambatrack_ros.training.synthetic_cache import load_cache
+from mambatrack_ros.training.teacher import OutputDistillation
 from mambatrack_ros.training.tracker_stage import TrackerObjective, freeze_for_stage2, stem_schedule, train_only
 from mambatrack_ros.types import ENHANCE_MODES
 
@@ -93,6 +94,14 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--distill-response-weight", type=float, default=0.0,
                      help="weight of the response-map distillation: the ban aid's foreground map on the night "
                           "crops pulled to the day teacher's (needs --distill and the ban aid; 0 = off)")
+    trk.add_argument("--teacher", default="", metavar="CKPT",
+                     help="a tracker checkpoint (e.g. the shipped tiny.pt), frozen: on each pair's daylight crops its "
+                          "fused features, score and box maps are what the student learns on its own crops")
+    trk.add_argument("--teacher-weight", type=float, default=1.0, help="weight of the --teacher terms")
+    trk.add_argument("--gt-weight", type=float, default=1.0,
+                     help="weight of the ground-truth losses (0 with --teacher: the teacher's answers only)")
+    trk.add_argument("--depth", type=int, default=0,
+                     help="Vim layers instead of the preset's (0: the preset's); --init fills the first ones")
     trk.add_argument("--stem-weights", default="", metavar="PTH",
                      help="nanotrackv3.pth: load the pretrained stem (presets with the nanotrack_v3 stem)")
     trk.add_argument("--ban-weights", default="", metavar="PTH",
@@ -163,7 +172,9 @@ def _config(args: argparse.Namespace) -> TrainConfig:
                        box=getattr(args, "box", ""), box_weights=getattr(args, "box_weights", ""),
                        train_only=getattr(args, "train_only", ""),
                        stem_freeze_steps=getattr(args, "stem_freeze_steps", 0),
-                       stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every)
+                       stem_lr_mult=getattr(args, "stem_lr_mult", TrainConfig().stem_lr_mult), val_every=args.val_every,
+                       teacher=getattr(args, "teacher", ""), teacher_weight=getattr(args, "teacher_weight", 1.0),
+                       gt_weight=getattr(args, "gt_weight", 1.0), depth=getattr(args, "depth", 0))
 
 
 def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.device) -> nn.Module:
@@ -173,7 +184,8 @@ def _initial_model(cfg: TrainConfig, resumed: nn.Module | None, device: torch.de
     if resumed is not None:
         return resumed
     config = get_preset(cfg.preset)
-    model = build_model(config.replace(box=cfg.box) if cfg.box else config)
+    config = config.replace(box=cfg.box) if cfg.box else config
+    model = build_model(config.replace(depth=cfg.depth) if cfg.depth else config)
     if cfg.init:
         load_matching(model, cfg.init)
     if cfg.stem_weights:
@@ -254,11 +266,16 @@ def tracker_stage(args: argparse.Namespace, cfg: TrainConfig):
             raise ValueError("--distill-response-weight needs --distill (the teacher's weights)")
         distill = (StemDistillation(cfg.distill, model.config.embed_dim, response=cfg.distill_response_weight > 0)
                    .to(d.device) if cfg.distill else None)
+        if cfg.gt_weight == 0 and not cfg.teacher:
+            raise ValueError("--gt-weight 0 needs --teacher: nothing else would be learned")
+        teacher = OutputDistillation(cfg.teacher, d.device) if cfg.teacher else None
         objective = TrackerObjective(model, cfg.enhance_prob, distill=distill, distill_weight=cfg.distill_weight,
-                                     response_weight=cfg.distill_response_weight)
+                                     response_weight=cfg.distill_response_weight, teacher=teacher,
+                                     teacher_weight=cfg.teacher_weight, gt_weight=cfg.gt_weight)
         freeze = cfg.stem_freeze_steps > 0
         return Stage(model, objective, PairDataset(sources, pair_cfg, length=10**9, seed=cfg.seed,
-                                                   keep_day=distill is not None), validate, "auc", aux=distill,
+                                                   keep_day=distill is not None or teacher is not None), validate,
+                     "auc", aux=distill,
                      at_step=stem_schedule(model, cfg.stem_freeze_steps) if freeze else None,
                      scheduled=("model.backbone.stem.",) if freeze else ())
     return build

@@ -69,6 +69,10 @@ class TrainConfig:
     stem_freeze_steps: int = 0  # steps with the pretrained stem frozen
     stem_lr_mult: float = 0.1  # the stem's lr factor once it trains (NanoTrack: 0.1 for its backbone)
     val_every: int = 0  # steps between validations (0: only at the end)
+    teacher: str = ""  # stage 2: a tracker checkpoint whose daylight answers the student learns ("" = off)
+    teacher_weight: float = 1.0
+    gt_weight: float = 1.0  # stage 2: weight of the ground-truth losses (0 with a teacher: its answers only)
+    depth: int = 0  # Vim layers instead of the preset's (a student shallower than its teacher); 0 = the preset's
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

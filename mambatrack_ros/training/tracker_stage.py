@@ -14,6 +14,7 @@ from mambatrack_ros.model.losses import generate_heatmap, tracking_loss
 from mambatrack_ros.model.mambatrack import MambaTrack
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from mambatrack_ros.training.distill import StemDistillation, distilled_module
+from mambatrack_ros.training.teacher import OutputDistillation, capture_head_input, teacher_inputs
 
 
 def xywh_to_cxcywh(box: torch.Tensor) -> torch.Tensor:
@@ -66,12 +67,18 @@ class TrackerObjective(nn.Module):
     def __init__(self, model: MambaTrack, enhance_prob: float = 0.0,
                  enhance_threshold: float = TrackerConfig().enhance_threshold,
                  distill: StemDistillation | None = None, distill_weight: float = 1.0,
-                 response_weight: float = 0.0):
+                 response_weight: float = 0.0, teacher: OutputDistillation | None = None,
+                 teacher_weight: float = 1.0, gt_weight: float = 1.0):
         super().__init__()
         self.model, self.enhance_prob, self.enhance_threshold = model, enhance_prob, enhance_threshold
         self.distill, self.distill_weight, self.response_weight = distill, distill_weight, response_weight
+        self.teacher, self.teacher_weight, self.gt_weight = teacher, teacher_weight, gt_weight
         self._stem_out: list[torch.Tensor] = []
         self._logits_out: list[torch.Tensor] = []
+        self._head_in: list[torch.Tensor] = []
+        if teacher is not None:
+            teacher.check_student(model)
+            capture_head_input(model, self._head_in)
         if distill is not None:  # the student's stem maps, template then search, of the forward just run
             distilled_module(model.backbone.stem).register_forward_hook(self._keep(self._stem_out))
             if distill.response:
@@ -111,12 +118,19 @@ class TrackerObjective(nn.Module):
         text = self.text_features(list(batch["prompt"]), device)
         self._stem_out.clear()
         self._logits_out.clear()
+        self._head_in.clear()
         out = self.model(template, search, text)
         box = batch["box"].to(device)
         cfg = self.model.config
         heatmap = generate_heatmap(box, cfg.search_size, cfg.stride)
         loss, stats = tracking_loss(out, xywh_to_cxcywh(box), heatmap)
+        loss = self.gt_weight * loss
         stats = {k: float(v) for k, v in stats.items()}
+        if self.teacher is not None:
+            answers, feat = self.teacher.answers(*teacher_inputs(template, search, batch), list(batch["prompt"]))
+            imitation, teacher_stats = self.teacher.loss(out, self._head_in[0], answers, feat)
+            loss = loss + self.teacher_weight * imitation
+            stats.update(teacher_stats)
         if self.distill is not None:
             distill, response = self.distill.loss(self._stem_out, [batch["template_day"], batch["search_day"]],
                                                   batch["has_day"], self._logits_out[0] if self._logits_out else None)
