@@ -34,9 +34,11 @@ class OutputDistillation:
         """The features and maps must be compared cell by cell: same crops, grid and width."""
         mine, theirs = student.config, self.teacher.config
         fields = ("template_size", "search_size", "stride", "embed_dim")
-        wrong = [f"{f} {getattr(mine, f)} != {getattr(theirs, f)}" for f in fields if getattr(mine, f) != getattr(theirs, f)]
+        wrong = [f"{f} {getattr(mine, f)} != {getattr(theirs, f)}" for f in fields
+                 if getattr(mine, f) != getattr(theirs, f)]
         if wrong:
-            raise ValueError(f"--teacher: the student's crops or features differ from the teacher's: {', '.join(wrong)}")
+            raise ValueError("--teacher: the student's crops or features differ from the teacher's: "
+                             + ", ".join(wrong))
 
     @torch.no_grad()
     def answers(self, template: Tensor, search: Tensor, prompts: list[str]) -> tuple[dict[str, Tensor], Tensor]:
