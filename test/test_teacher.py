@@ -44,6 +44,8 @@ def test_a_copy_of_the_teacher_answers_as_it_does_by_day_and_not_at_night(teache
     assert day["Loss/teacher_feat"] < 1e-8, day
     assert night["Loss/teacher_feat"] > 1e-3, night
     assert night["Loss/teacher_box"] > day["Loss/teacher_box"]
+    terms = ("Loss/teacher_feat", "Loss/teacher_score", "Loss/teacher_box")
+    assert night["Loss/objective"] == pytest.approx(sum(night[k] for k in terms), rel=1e-5)  # --gt-weight 0
 
 
 def test_the_teacher_terms_alone_pull_the_student_back_at_night(teacher_file):

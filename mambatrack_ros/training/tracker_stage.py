@@ -138,4 +138,6 @@ class TrackerObjective(nn.Module):
             stats["Loss/distill"] = float(distill.detach())
             if self.distill.response:
                 stats["Loss/distill_response"] = float(response.detach())
+        if self.teacher is not None or self.distill is not None or self.gt_weight != 1.0:
+            stats["Loss/objective"] = float(loss.detach())  # Loss/total stays the ground-truth loss, comparable
         return loss, stats
