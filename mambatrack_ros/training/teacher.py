@@ -32,10 +32,9 @@ class OutputDistillation:
 
     def check_student(self, student: MambaTrack) -> None:
         """The features and maps must be compared cell by cell: same crops, grid and width."""
-        mine, theirs = student.config, self.teacher.config
         fields = ("template_size", "search_size", "stride", "embed_dim")
-        wrong = [f"{f} {getattr(mine, f)} != {getattr(theirs, f)}" for f in fields
-                 if getattr(mine, f) != getattr(theirs, f)]
+        pairs = {f: (getattr(student.config, f), getattr(self.teacher.config, f)) for f in fields}
+        wrong = [f"{f} {mine} != {theirs}" for f, (mine, theirs) in pairs.items() if mine != theirs]
         if wrong:
             raise ValueError("--teacher: the student's crops or features differ from the teacher's: "
                              + ", ".join(wrong))
