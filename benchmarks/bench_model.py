@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_model.py                 # both presets, 2 threads
     .venv/bin/python benchmarks/bench_model.py --preset tiny --iters 50
-    .venv/bin/python benchmarks/bench_model.py --runtime onnxruntime   # stem and head in onnxruntime, as the tracker
+    .venv/bin/python benchmarks/bench_model.py --runtime onnxruntime   # onnxruntime around the scans, as the tracker
 
 Each preset runs in its own process so that its peak RSS is its own. Weights are random (speed does not
 depend on them). The figures depend on the machine and on its load: say which machine and how loaded.
@@ -90,6 +90,8 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
             "visual encoder (search stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
             **(ban_rows(model.backbone, feat_z, search, iters) if model.backbone.ban is not None else {}),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
+            "fused path (Vim + aids + CMM, in track)": median_ms(
+                lambda: model.fuse(feat_z, feat_x, text), iters),
             f"head + decode (box: {cfg.box})": median_ms(lambda: model.maps(feat, feat_z, feat_x), iters),
             "track (a frame: template features cached)": median_ms(lambda: model.track(feat_z, search, text), iters),
             "enhance(search) + track": median_ms(lambda: model.track(feat_z, model.enhance(search), text), slow),
@@ -97,7 +99,7 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
     scan = "compiled CPU kernel" if fast_scan_available() else "REFERENCE (slow) scan"
     load = os.getloadavg()[0]
     print(f"\n== preset {preset}: {threads} threads, torch {torch.__version__}, scan: {scan}, "
-          f"stem and head: {runs_on}, load average {load:.1f} on {os.cpu_count()} CPUs")
+          f"runtime: {runs_on}, load average {load:.1f} on {os.cpu_count()} CPUs")
     print(f"{'':<42} {'wall ms':>9} {'cpu ms':>9}")
     for name, (wall, cpu) in rows.items():
         print(f"{name:<42} {wall:9.2f} {cpu:9.2f}")
@@ -114,7 +116,7 @@ def main() -> int:
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--runtime", choices=["torch", "onnxruntime"], default="torch",
-                        help="what runs the stem and head (TrackerConfig.runtime)")
+                        help="what runs the network around its scans (TrackerConfig.runtime)")
     args = parser.parse_args()
     if args.preset:
         bench(args.preset, args.iters, args.threads, args.runtime)

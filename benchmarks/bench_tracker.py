@@ -142,7 +142,7 @@ def main() -> int:
     add_threads_argument(parser)
     parser.add_argument("--mlle-scale", type=int, default=0, help="enhancer mlle_scale (0: the checkpoint's)")
     parser.add_argument("--runtimes", nargs="*", default=["torch", "onnxruntime"], choices=["torch", "onnxruntime"],
-                        help="what runs the stem and head on the CPU, one table row pair each")
+                        help="what runs the network around its scans on the CPU, one table row pair each")
     parser.add_argument("--hog", action="store_true", help="everything beside a CPU hog (one busy core)")
     args = parser.parse_args()
     sequence = DATA / args.sequence

@@ -9,7 +9,7 @@ mambatrack:
     checkpoint: tiny            # preset name (mambatrack_ros/weights/<name>.pt) or a path to a .pt file
     preset: ""                  # when set, the checkpoint must hold this preset (paper | tiny)
     device: auto                # auto (CUDA when present) | cpu | cuda | cuda:N
-    runtime: auto               # auto | torch | onnxruntime: what runs the stem and head on the CPU (auto = onnxruntime when installed)
+    runtime: auto               # auto | torch | onnxruntime: what runs the network around its scans on the CPU (auto = onnxruntime when installed)
     # Low-light enhancer (MLLE), decided per frame from the search crop's brightness
     enhance_mode: auto          # auto | always | never
     enhance_threshold: 0.25     # mean crop brightness in [0, 1] below which `auto` enhances

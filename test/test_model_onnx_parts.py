@@ -1,4 +1,4 @@
-"""The stem and head run by onnxruntime compute what torch computes, and the tracker uses them on the CPU."""
+"""The parts run by onnxruntime compute what torch computes, and the tracker uses them on the CPU."""
 from __future__ import annotations
 
 import logging
@@ -11,6 +11,7 @@ from mambatrack_ros.model import onnx_cache, onnx_parts
 from mambatrack_ros.model.checkpoint import load_checkpoint, save_checkpoint
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.onnx_parts import OnnxPart, use_onnxruntime
+from mambatrack_ros.model.onnx_segments import SegmentedPart
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.tracking.tracker import Tracker, TrackerConfig
 
@@ -25,10 +26,9 @@ def crops() -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def expected_parts(model) -> list[str]:
-    """What ``use_onnxruntime`` swaps in a model of this layout, in its order."""
+    """What ``use_onnxruntime`` swaps in a model of this layout, in its order (the ``ban`` aid is inside ``fuse``)."""
     towers = ["head.offset", "head.size"] if "center" in model.config.box_parts else []
-    return ["backbone.stem", "head.ctr", *towers, *(["box"] if model.box is not None else []),
-            *(["backbone.ban"] if model.backbone.ban is not None else [])]
+    return ["fuse", "backbone.stem", "head.ctr", *towers, *(["box"] if model.box is not None else []), "mlle"]
 
 
 @pytest.mark.parametrize("preset,box", [("tiny", "center"), ("tiny", "ban"), ("tiny", "center+ban"),
@@ -36,18 +36,26 @@ def expected_parts(model) -> list[str]:
 def test_swapped_parts_match_torch(preset: str, box: str, crops, tmp_path) -> None:
     torch.manual_seed(0)
     path = tmp_path / "w.pt"
-    model = build_model(get_preset(preset).replace(box=box))
+    config = get_preset(preset).replace(box=box)
+    if preset == "paper":  # its layout (patch stem, a full-size enhancer with scans at every level), fewer layers
+        config = config.replace(depth=2, mlle_num_blocks=(1, 1, 1), mlle_n_feat=8)
+    model = build_model(config)
     if model.backbone.ban is not None:  # its projection starts at zero: make its output count
         torch.nn.init.normal_(model.backbone.ban.proj.weight, std=0.05)
     save_checkpoint(path, model)
     reference, swapped = load_checkpoint(path).eval(), load_checkpoint(path).eval()
     assert use_onnxruntime(swapped) == expected_parts(model)
-    assert isinstance(swapped.backbone.stem, OnnxPart)
+    assert isinstance(swapped.backbone.stem, OnnxPart) and isinstance(swapped.fuse_runner, SegmentedPart)
     template, search = crops
     with torch.inference_mode():  # batch 2 and both crop sizes go through the one dynamic graph
-        want, got = reference(template, search), swapped(template, search)
-    for key in ("score_map", "size_map", "offset_map", "pred_boxes"):
-        assert torch.allclose(want[key], got[key], atol=1e-4), (key, (want[key] - got[key]).abs().max())
+        text = reference.encode_prompt("the red car").expand(2, -1)
+        for prompt in (text, None):  # with no prompt the CMM's other path runs, in torch
+            want, got = reference(template, search, prompt), swapped(template, search, prompt)
+            for key in ("score_map", "size_map", "offset_map", "pred_boxes"):
+                assert torch.allclose(want[key], got[key], atol=1e-4), (key, (want[key] - got[key]).abs().max())
+        for crop in (template, search, search[..., :100, :100]):  # 100: not a multiple of 4 x mlle_scale, torch's
+            dark = crop * 0.2
+            assert torch.allclose(reference.enhance(dark), swapped.enhance(dark), atol=1e-5)
 
 
 def test_shipped_weights_match_torch(crops) -> None:
@@ -57,8 +65,12 @@ def test_shipped_weights_match_torch(crops) -> None:
     with torch.inference_mode():
         feat = reference.template_features(template)
         assert torch.allclose(feat, swapped.template_features(template), atol=1e-3 * feat.abs().max().item())
-        want, got = reference.track(feat, search), swapped.track(feat, search)
-    assert torch.allclose(want["score_map"], got["score_map"], atol=1e-4)
+        text = reference.encode_prompt("the target").expand(2, -1)
+        want, got = reference.track(feat, search, text), swapped.track(feat, search, text)
+        assert torch.allclose(want["score_map"], got["score_map"], atol=1e-4)
+        assert torch.allclose(want["pred_boxes"], got["pred_boxes"], atol=1e-4)
+        dark = search * 0.15
+        assert torch.allclose(reference.enhance(dark), swapped.enhance(dark), atol=1e-5)
 
 
 def test_runtime_choice_reaches_the_tracker() -> None:
@@ -116,8 +128,11 @@ def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, t
     assert len(exported) == len(swapped), "the second load exported again"
     assert f"{len(swapped)} of {len(swapped)} graphs from the cache" in caplog.text
     template, search = crops
-    with torch.inference_mode():
-        assert torch.equal(first(template, search)["score_map"], again(template, search)["score_map"])
+    with torch.inference_mode():  # with a prompt, so the fused path's pieces, kept packed, run
+        text = first.encode_prompt("a boat").expand(2, -1)
+        assert isinstance(again.fuse_runner, SegmentedPart)
+        assert torch.equal(first(template, search, text)["score_map"], again(template, search, text)["score_map"])
+        assert torch.equal(first.enhance(search * 0.2), again.enhance(search * 0.2))
     changed = load_checkpoint(path).eval()
     with torch.no_grad():
         changed.head.ctr[0][0].weight.mul_(2.0)  # new weights in one part: only that graph is exported again
@@ -128,9 +143,10 @@ def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, t
 def test_the_install_step_leaves_nothing_for_a_tracker_to_export(monkeypatch, tmp_path, capsys) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
     assert onnx_parts.main(["tiny"]) == 0  # what make venv runs for the shipped weights
-    # stem, ban aid, the head's score / offset / size towers, the box branch (box: center+ban)
-    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 6
-    assert f"6 graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
+    # the fused path (Vim layers and CMM, with the ban aid), stem, the head's score / offset / size towers, the box
+    # branch (box: center+ban) and the enhancer
+    assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 7
+    assert f"7 graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
     exported = _count_exports(monkeypatch)
     tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))  # as the node loads it
     assert exported == [] and isinstance(tracker.model.backbone.stem, OnnxPart)
@@ -154,13 +170,13 @@ def test_a_broken_cached_graph_is_exported_again(monkeypatch, tmp_path, caplog) 
 def test_no_cache_when_turned_off_or_unwritable(monkeypatch, tmp_path, caplog) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, "")
     assert onnx_cache.cache_dir() is None
-    assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 5
+    assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 6
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(blocker))
     monkeypatch.setattr(onnx_cache, "_warned_unwritable", False)
     with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_cache"):
-        assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 5
+        assert len(use_onnxruntime(build_model(get_preset("tiny")).eval())) == 6
     assert caplog.text.count("cannot keep exported ONNX graphs") == 1
 
 

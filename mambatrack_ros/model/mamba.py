@@ -122,9 +122,10 @@ def ssm_scan(
     d = kd // k
     n_state = a_log.shape[1]
     rank = dt_proj_w.shape[-1]
-    x_dbl = torch.einsum("bkdl,kcd->bkcl", xs.reshape(batch, k, d, length), x_proj_w)
+    # batched products, not einsum: the same sums, and onnxruntime's Einsum is several times slower than its MatMul
+    x_dbl = torch.matmul(x_proj_w, xs.reshape(batch, k, d, length))  # (B, K, R+2N, L)
     dt_in, b_in, c_in = torch.split(x_dbl, [rank, n_state, n_state], dim=2)
-    delta = torch.einsum("bkrl,kdr->bkdl", dt_in, dt_proj_w).reshape(batch, kd, length)
+    delta = torch.matmul(dt_proj_w, dt_in).reshape(batch, kd, length)
     if k == 1:
         b_in, c_in = b_in[:, 0], c_in[:, 0]
     if _shape_log is not None:

@@ -43,6 +43,7 @@ class MambaTrack(nn.Module):
         self.cmm = cmm
         self.head = head
         self.box = box  # ``box: ban`` (or ``center+ban``): the size and offset maps (or half of them); None: the head's
+        self.fuse_runner: nn.Module | None = None  # ``fuse`` as onnxruntime runs it, set by ``onnx_parts``
 
     # language ------------------------------------------------------------------------------------------
     def tokenize(self, prompts: list[str], device: torch.device | str = "cpu") -> tuple[Tensor, Tensor]:
@@ -101,15 +102,22 @@ class MambaTrack(nn.Module):
 
     def track(self, template_feat: Tensor, search: Tensor, text_feat: Optional[Tensor] = None) -> dict[str, Tensor]:
         """``forward`` with the template's stem features (``template_features``) given instead of its crop."""
-        cfg = self.config
-        _check_crop("search", search, cfg.search_size)
+        _check_crop("search", search, self.config.search_size)
         search_feat = self.backbone.stem(search)
+        return self.maps(self.fuse(template_feat, search_feat, text_feat), template_feat, search_feat)
+
+    def fuse(self, template_feat: Tensor, search_feat: Tensor, text_feat: Optional[Tensor] = None) -> Tensor:
+        """The search features (B, C, S, S) the head reads, from both crops' stem features: the Vim layers over
+        [template; search] with the matching aids, then the CMM with the prompt.
+        """
+        if self.fuse_runner is not None and text_feat is not None:
+            return self.fuse_runner(template_feat, search_feat, text_feat)
+        cfg = self.config
         tokens = self.backbone.tokens(template_feat, search_feat)
         n_z = cfg.num_template_tokens
         fused = self.cmm(tokens[:, n_z:], tokens[:, :n_z], text_feat)
         s = cfg.feat_size
-        feat = fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
-        return self.maps(feat, template_feat, search_feat)
+        return fused[:, : cfg.num_search_tokens].transpose(1, 2).reshape(-1, cfg.embed_dim, s, s)
 
     def maps(self, feat: Tensor, template_feat: Tensor, search_feat: Tensor) -> dict[str, Tensor]:
         """``track``'s output from the fused search features (B, C, S, S): the centre head's score map, the size

@@ -272,7 +272,10 @@ class MLLE(nn.Module):
             illu_map, residual = self.maps(img)
         else:
             size = img.shape[-2:]
-            small = F.interpolate(img, size=[math.ceil(n / self.scale) for n in size], mode="area")
+            if size[0] % self.scale == 0 and size[1] % self.scale == 0:
+                small = F.avg_pool2d(img, self.scale)  # area resampling at this factor, which ONNX can export
+            else:
+                small = F.interpolate(img, size=[math.ceil(n / self.scale) for n in size], mode="area")
             both = F.interpolate(torch.cat(self.maps(small), dim=1), size=size, mode="bilinear",
                                  align_corners=False)
             illu_map, residual = both.chunk(2, dim=1)

@@ -4,7 +4,8 @@ Why: exporting the stem, the ``ban`` aid and the head took about 2 s of a node's
 and the export gives the same graph every time for the same weights and code. A graph is stored under a key that
 covers everything the export reads: the part's name, class, structure and weights, the example input shapes, the
 source of ``mambatrack_ros/model`` and torch's version. Any change there is a new key, so a stale graph is never
-used; an unreadable one is exported again.
+used; an unreadable one is exported again. A graph cut at its selective scans is kept as its pieces
+(``onnx_segments.pack``), so a start does not import onnx to cut it again.
 
 Where: ``$MAMBATRACK_CACHE_DIR/onnx`` if that is set (empty: no cache), else ``$XDG_CACHE_HOME/mambatrack_ros/onnx``
 or ``~/.cache/mambatrack_ros/onnx``. At most ``MAX_GRAPHS`` graphs are kept, the least recently used go first.

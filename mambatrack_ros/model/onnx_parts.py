@@ -2,9 +2,9 @@
 
 Why: at batch 1, eager PyTorch spends most of a small convolutional network's time between its ops, and
 onnxruntime runs the same graph 3-4 times faster (the NanoTrack v3 stem on a 256 crop: 5.7 against 21.5 ms
-on this loaded 2-core machine). Only the parts without a selective scan are exported: the visual stem, the
-``ban`` matching aid, the centre head's towers and the ``ban`` box branch. The Mamba layers stay in torch with the
-compiled scan kernel.
+on this loaded 2-core machine). The visual stem, the ``ban`` matching aid, the centre head's towers, the ``ban``
+box branch and the enhancer are exported; the enhancer's graph is cut at its selective scans, which the compiled
+scan kernel runs (``onnx_segments``). The Vim layers and the CMM stay in torch.
 
 The graphs are exported from the weights just loaded, when the tracker loads its checkpoint, so nothing has to
 be kept in step with the ``.pt`` file; ``onnx_cache`` keeps them between runs under a key of those weights and
@@ -21,7 +21,8 @@ import warnings
 import torch
 from torch import Tensor, nn
 
-from mambatrack_ros.model import onnx_cache
+from mambatrack_ros.model import onnx_cache, onnx_segments
+from mambatrack_ros.model.onnx_segments import SegmentedPart
 from mambatrack_ros.types import RUNTIMES
 
 log = logging.getLogger(__name__)
@@ -44,28 +45,54 @@ class OnnxPart(nn.Module):
         return f"{self.name}, onnxruntime"
 
 
-def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str, threads: int) -> tuple[OnnxPart, bool]:
-    """``module`` as an onnxruntime session, and whether its graph came from the cache. Batch, height and width of
-    each input stay dynamic (one graph for template and search crops). Idle intra-op threads sleep instead of
-    spinning, as torch's do here (OMP PASSIVE).
+def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str,
+                threads: int) -> tuple[OnnxPart | SegmentedPart, bool]:
+    """``module`` run by onnxruntime, and whether its graph came from the cache. The batch of each input stays
+    dynamic, and the height and width of an image (one graph for template and search crops). A module with
+    selective scans is cut at them (``onnx_segments``). Idle intra-op threads sleep instead of spinning, as
+    torch's do here (OMP PASSIVE).
     """
     key = onnx_cache.graph_key(module, examples, name)
     graph = onnx_cache.load(key)
     if graph is not None:
         try:
-            return OnnxPart(_session(graph, threads), name), True
-        except Exception as exc:  # a truncated or foreign file: onnxruntime raises its own types
+            return _part(graph, threads, name), True
+        except Exception as exc:  # a truncated or foreign file: onnx and onnxruntime raise their own types
             log.warning("%s: the cached ONNX graph does not load (%s: %s); exporting it again", name,
                         type(exc).__name__, exc)
     buffer = io.BytesIO()
     names = [f"x{i}" for i in range(len(examples))]
+    axes = {n: {0: "batch", 2: "height", 3: "width"} if x.dim() == 4 else {0: "batch"} for n, x in zip(names, examples)}
     with warnings.catch_warnings():  # the TorchScript exporter is deprecated; the new one needs onnxscript
         warnings.simplefilter("ignore")
-        torch.onnx.export(module.eval(), examples, buffer, input_names=names, output_names=["y"],
-                          dynamic_axes={n: {0: "batch", 2: "height", 3: "width"} for n in names}, dynamo=False)
-    part = OnnxPart(_session(buffer.getvalue(), threads), name)
-    onnx_cache.store(key, buffer.getvalue())
+        torch.onnx.export(module.eval(), examples, buffer, input_names=names, dynamic_axes=axes, dynamo=False)
+    graph = buffer.getvalue()
+    if onnx_segments.SCAN_TYPE.encode() in graph and onnx_segments.has_scans(graph):
+        graph = onnx_segments.pack(*onnx_segments.split(graph))
+    part = _part(graph, threads, name)
+    onnx_cache.store(key, graph)
     return part, False
+
+
+def _part(graph: bytes, threads: int, name: str) -> OnnxPart | SegmentedPart:
+    """An ONNX graph's session, or the pieces of one cut at its scans (``onnx_segments.pack``)."""
+    if graph.startswith(onnx_segments.PACKED):
+        return SegmentedPart(graph, lambda piece: _session(piece, threads), name)
+    return OnnxPart(_session(graph, threads), name)
+
+
+class SizeGuard(nn.Module):
+    """An exported image part for inputs whose sides are multiples of ``multiple``, ``module`` itself for any other:
+    the export fixed the padding that the sides it traced needed (none).
+    """
+
+    def __init__(self, part: nn.Module, module: nn.Module, multiple: int) -> None:
+        super().__init__()
+        self.part, self.module, self.multiple = part, module, multiple
+
+    def forward(self, x: Tensor) -> Tensor:
+        h, w = x.shape[-2:]
+        return self.part(x) if h % self.multiple == 0 and w % self.multiple == 0 else self.module(x)
 
 
 def _session(graph: bytes, threads: int) -> object:
@@ -80,7 +107,7 @@ def _session(graph: bytes, threads: int) -> object:
 
 
 def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
-    """Swap a CPU ``MambaTrack``'s stem and head towers for onnxruntime sessions, in place; the names swapped.
+    """Swap a CPU ``MambaTrack``'s parts for onnxruntime sessions, in place; the names swapped.
 
     For inference only: the swapped model has no trainable stem or head. ``torch`` or a CUDA model swaps
     nothing.
@@ -93,35 +120,56 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
         import onnxruntime  # noqa: F401
     except ImportError as exc:
         (log.warning if runtime == "onnxruntime" else log.info)(
-            "onnxruntime is not installed (%s): the stem and head run in torch, slower on the CPU", exc)
+            "onnxruntime is not installed (%s): the whole network runs in torch, slower on the CPU", exc)
         return []
     start = time.perf_counter()
     cfg, threads = model.config, torch.get_num_threads()
     feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
     side = cfg.template_size // cfg.stride
     template = torch.zeros(1, cfg.embed_dim, side, side)
-    parts = {"backbone.stem": (torch.zeros(1, 3, cfg.search_size, cfg.search_size),), "head.ctr": (feat,)}
+    # name: (what is exported, its example inputs); the fused path first, while its parts are still torch's
+    parts = {"fuse": (_Fuse(model), (template, feat, torch.zeros(1, cfg.embed_dim))),
+             "backbone.stem": (model.backbone.stem, (torch.zeros(1, 3, cfg.search_size, cfg.search_size),)),
+             "head.ctr": (model.head.ctr, (feat,))}
     if "center" in cfg.box_parts:
-        parts.update({"head.offset": (feat,), "head.size": (feat,)})
+        parts.update({"head.offset": (model.head.offset, (feat,)), "head.size": (model.head.size, (feat,))})
     if model.box is not None:
-        parts["box"] = (template, feat)
+        parts["box"] = (model.box, (template, feat))
     if model.backbone.ban is not None:
-        parts["backbone.ban"] = (template, feat)
+        parts["backbone.ban"] = (model.backbone.ban, (template, feat))
+    parts["mlle"] = (model.mlle, (torch.zeros(1, 3, cfg.search_size, cfg.search_size),))
     swapped, cached = [], 0
-    for name, example in parts.items():
-        parent_name, _, attr = name.rpartition(".")
-        parent = model.get_submodule(parent_name)
+    for name, (module, example) in parts.items():
+        if name == "backbone.ban" and "fuse" in swapped:
+            continue  # inside the fused path's graph
         try:
-            part, from_cache = export_part(getattr(parent, attr), example, name, threads)
+            part, from_cache = export_part(module, example, name, threads)
         except Exception as exc:  # the exporter and onnxruntime raise many types; torch still runs the part
             log.warning("%s stays in torch: its onnxruntime export failed (%s: %s)", name, type(exc).__name__, exc)
-        else:
-            setattr(parent, attr, part)
-            swapped.append(name)
-            cached += from_cache
+            continue
+        if name == "mlle":  # the enhancer pads its sides to multiples of 4 x mlle_scale, fixed in the trace
+            part = SizeGuard(part, module, 4 * cfg.mlle_scale)
+        parent_name, _, attr = name.rpartition(".")
+        setattr(model.get_submodule(parent_name), "fuse_runner" if name == "fuse" else attr, part)
+        swapped.append(name)
+        cached += from_cache
     log.info("onnxruntime runs %s (%d threads; %d of %d graphs from the cache, %.1f s)",
              ", ".join(swapped) or "nothing", threads, cached, len(swapped), time.perf_counter() - start)
     return swapped
+
+
+class _Fuse(nn.Module):
+    """``MambaTrack.fuse`` as a module to export. Its submodules are the parts the path reads, so the graph's cache
+    key changes with their weights only.
+    """
+
+    def __init__(self, model: nn.Module) -> None:
+        super().__init__()
+        self.backbone, self.cmm = model.backbone, model.cmm
+        object.__setattr__(self, "_fuse", model.fuse)  # not a submodule: the head and enhancer are not in this graph
+
+    def forward(self, template_feat: Tensor, search_feat: Tensor, text_feat: Tensor) -> Tensor:
+        return self._fuse(template_feat, search_feat, text_feat)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -13,6 +13,9 @@ the model calls; it picks, per call:
 The same compiled library holds Mamba's causal depth-wise conv1d + SiLU before the scan
 (`causal_conv1d_silu`), used on the CPU when no gradient is recorded; its reference is torch's conv.
 
+In an ONNX export each scan is one custom node (`SCAN_OP`, `_ScanNode`), where `onnx_segments` cuts the graph:
+onnxruntime runs the ops between the scans, this module the scans.
+
 `MAMBATRACK_SCAN=ref` forces the reference everywhere; `MAMBATRACK_SCAN=fast` forbids the silent fallback
 (an error says why the fast path is missing). All paths compute in fp32 and return u's dtype.
 """
@@ -266,8 +269,18 @@ def selective_scan_fn(
     delta_bias: Optional[Tensor] = None,
     delta_softplus: bool = False,
 ) -> Tensor:
-    """The scan every model block calls (mamba_ssm's `selective_scan_fn` semantics); the fastest path."""
+    """The scan every model block calls (mamba_ssm's `selective_scan_fn` semantics); the fastest path. In an
+    ONNX export it is one ``SCAN_OP`` node (`_ScanNode`).
+    """
     _check_inputs(u, delta, A, B, C, D, z, delta_bias)
+    args = (u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    if torch.onnx.is_in_onnx_export():
+        return _ScanNode.apply(*args)
+    return _run_scan(*args)
+
+
+def _run_scan(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Optional[Tensor], z: Optional[Tensor],
+              delta_bias: Optional[Tensor], delta_softplus: bool) -> Tensor:
     args = (u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     mode = _scan_mode()
     if mode == "ref":
@@ -283,6 +296,40 @@ def selective_scan_fn(
         _warn_fallback()
         return selective_scan_ref(*args)
     return _FastScan.apply(*args)
+
+
+SCAN_OP = "mambatrack::SelectiveScan"
+SCAN_INPUTS = ("u", "delta", "A", "B", "C", "D", "z", "delta_bias")  # the node's inputs: those not None, in order
+
+
+class _ScanNode(torch.autograd.Function):
+    """The scan as one custom node of an ONNX graph, which ``onnx_segments`` cuts the graph at and runs by
+    ``run_scan_node``. onnxruntime has no such op and the recurrence has no good ONNX form; the parts between
+    the scans, many small ops, are what onnxruntime runs faster. The trace computes the real scan, so the shapes
+    after it are right.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, *args: Any) -> Tensor:
+        return _run_scan(*args)
+
+    @staticmethod
+    def symbolic(g: Any, *args: Any) -> Any:
+        *tensors, delta_softplus = args
+        present = [(name, x) for name, x in zip(SCAN_INPUTS, tensors) if x is not None and not _is_none(x)]
+        out = g.op(SCAN_OP, *(x for _, x in present), inputs_s=",".join(name for name, _ in present),
+                   delta_softplus_i=int(delta_softplus))
+        return out.setType(tensors[0].type().with_dtype(torch.float32))  # u's shape, in fp32
+
+
+def _is_none(value: Any) -> bool:
+    """A traced None (a graph value of NoneType), as the exporter may pass an omitted optional input."""
+    return hasattr(value, "type") and value.type().kind() == "NoneType"
+
+
+def run_scan_node(inputs: dict[str, Tensor], delta_softplus: bool) -> Tensor:
+    """A ``SCAN_OP`` node's output from its named inputs (``SCAN_INPUTS``; a missing one is None)."""
+    return _run_scan(*(inputs.get(name) for name in SCAN_INPUTS), delta_softplus)
 
 
 _conv_checked = False
@@ -314,7 +361,8 @@ def causal_conv1d_silu(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
     record (the kernel has no backward), and ``MAMBATRACK_SCAN`` not ``ref``.
     """
     needs_grad = torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad)
-    if x.device.type == "cpu" and not needs_grad and _scan_mode() != "ref":
+    exporting = torch.onnx.is_in_onnx_export()  # the reference is plain ONNX ops
+    if x.device.type == "cpu" and not needs_grad and not exporting and _scan_mode() != "ref":
         op = _conv_kernel()
         if op is not None:
             return op(x, weight.reshape(weight.shape[0], -1), bias).to(x.dtype)

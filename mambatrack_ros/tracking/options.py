@@ -126,9 +126,9 @@ class TrackerConfig:
     preset: str = option("", "When set, the checkpoint must hold this preset (paper or tiny).")
     device: str = option("auto", "auto (CUDA when available, else CPU), cpu, cuda or cuda:N.",
                          pattern=r"auto|cpu|cuda(:\d+)?", accepts="auto, cpu, cuda or cuda:N")
-    runtime: str = option("auto", "What runs the stem and head on the CPU: auto (onnxruntime when installed, else "
-                          "torch), torch or onnxruntime (as auto, but a warning when it cannot). The Mamba layers "
-                          "always run in torch.", choices=RUNTIMES)
+    runtime: str = option("auto", "What runs the network on the CPU: auto (onnxruntime when installed, else torch), "
+                          "torch or onnxruntime (as auto, but a warning when it cannot). The selective scans always "
+                          "run in torch's compiled kernel.", choices=RUNTIMES)
     enhance_mode: str = option("auto", "Low-light enhancer: auto (when the search crop is darker than "
                                "enhance_threshold), always or never.", choices=ENHANCE_MODES)
     enhance_threshold: float = option(0.25, "Mean RGB brightness of the search crop, in [0, 1], below which "

@@ -102,7 +102,7 @@ class Tracker:
         self._text_feat: torch.Tensor | None = None  # the prompt's feature; None until the first search needs it
         self._template_crop: np.ndarray | None = None
         self._templates: dict[bool, torch.Tensor] = {}  # its stem features, keyed by "enhanced"
-        self._own_model = model is None  # loaded here, so its stem and head may run in onnxruntime
+        self._own_model = model is None  # loaded here, so its parts may run in onnxruntime
         self._box: Box | None = None
         self._confident_box: Box | None = None
         self._confident_reported: Box | None = None  # as reported: the user's first box, or a calibrated prediction
