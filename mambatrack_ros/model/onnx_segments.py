@@ -27,6 +27,8 @@ SCAN_DOMAIN, SCAN_TYPE = SCAN_OP.split("::")
 
 @dataclass(frozen=True)
 class ScanNode:
+    """One scan between two pieces: where its arguments come from and where its output goes."""
+
     inputs: dict[str, str]  # the scan's argument name -> the graph value it reads
     constants: dict[str, Tensor]  # the arguments the export folded into initializers (A, D, the dt bias)
     output: str
@@ -35,6 +37,8 @@ class ScanNode:
 
 @dataclass(frozen=True)
 class Stage:
+    """One piece: the values it reads and passes on by name, then the scans that can run once it has."""
+
     graph: bytes | None  # an ONNX model of this stage's ordinary nodes; None when it has none
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
@@ -42,6 +46,7 @@ class Stage:
 
 
 def has_scans(graph: bytes) -> bool:
+    """Whether an exported graph holds a ``SCAN_OP`` node (onnx is imported only here and in ``split``)."""
     import onnx
 
     return any(_is_scan(node) for node in onnx.load_from_string(graph).graph.node)
@@ -119,6 +124,7 @@ def pack(stages: list[Stage], inputs: list[str], outputs: list[str]) -> bytes:
 
 
 def unpack(data: bytes) -> tuple[list[Stage], list[str], list[str]]:
+    """``pack``'s bytes back; an error for anything else, so that the cache exports a bad file again."""
     if not data.startswith(PACKED):
         raise ValueError("not a graph cut at its scans")
     saved = torch.load(io.BytesIO(data[len(PACKED):]), weights_only=True)
