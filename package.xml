@@ -30,9 +30,9 @@
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- Optional: the `tokenizers` pip package (real GPT-NeoX tokenizer); without it a built-in one is used. -->
-  <!-- onnxruntime runs the tracker's stem and head on the CPU (about 2x the frame rate; without it they run in
-       torch, with an info line), and NanoTrack v3, the evaluation peer (mambatrack-eval nano3), which also needs
-       the `onnx` pip package (no rosdep key). -->
+  <!-- onnxruntime runs the tracker's network around its selective scans on the CPU (about 2x the frame rate;
+       without it the network runs in torch, with an info line), and NanoTrack v3, the evaluation peer
+       (mambatrack-eval nano3). Exporting the graphs, and nano3, also need the `onnx` pip package (no rosdep key). -->
   <exec_depend>python3-onnxruntime-pip</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 
 import pytest
 import torch
@@ -189,3 +190,20 @@ def test_the_cache_keeps_the_most_recently_used_graphs(monkeypatch, tmp_path) ->
     onnx_cache.store("key5", b"graph")
     assert sorted(p.stem for p in (tmp_path / "onnx").glob("*.onnx")) == ["key3", "key4", "key5"]
     assert onnx_cache.load("key0") is None and onnx_cache.load("key5") == b"graph"
+
+
+def test_a_start_from_the_cache_needs_no_onnx_package(monkeypatch, tmp_path, crops) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    torch.manual_seed(5)
+    path = tmp_path / "w.pt"
+    save_checkpoint(path, build_model(get_preset("tiny")))
+    exported = use_onnxruntime(load_checkpoint(path).eval())  # the export itself needs onnx (torch's exporter does)
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now raises ImportError, as when it is not installed
+    reference, model = load_checkpoint(path).eval(), load_checkpoint(path).eval()
+    assert use_onnxruntime(model) == exported and isinstance(model.fuse_runner, SegmentedPart)
+    template, search = crops
+    with torch.inference_mode():
+        text = reference.encode_prompt("a boat").expand(2, -1)
+        want, got = reference(template, search, text), model(template, search, text)
+        assert torch.allclose(want["score_map"], got["score_map"], atol=1e-4)
+        assert torch.allclose(reference.enhance(search * 0.2), model.enhance(search * 0.2), atol=1e-5)
