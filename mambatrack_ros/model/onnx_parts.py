@@ -2,9 +2,9 @@
 
 Why: at batch 1, eager PyTorch spends most of a small convolutional network's time between its ops, and
 onnxruntime runs the same graph 3-4 times faster (the NanoTrack v3 stem on a 256 crop: 5.7 against 21.5 ms
-on this loaded 2-core machine). The visual stem, the ``ban`` matching aid, the centre head's towers, the ``ban``
-box branch and the enhancer are exported; the enhancer's graph is cut at its selective scans, which the compiled
-scan kernel runs (``onnx_segments``). The Vim layers and the CMM stay in torch.
+on this loaded 2-core machine). Exported are the visual stem, the centre head's towers, the ``ban`` box branch,
+the fused path (``MambaTrack.fuse``: the matching aids, the Vim layers and the CMM) and the enhancer; the graphs
+with selective scans are cut at them, and the compiled scan kernel runs the scans (``onnx_segments``).
 
 The graphs are exported from the weights just loaded, when the tracker loads its checkpoint, so nothing has to
 be kept in step with the ``.pt`` file; ``onnx_cache`` keeps them between runs under a key of those weights and
