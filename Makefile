@@ -21,13 +21,14 @@ DEMO_ARGS ?=
 VISION_MSGS_SRC := $(wildcard interfaces/vision_msgs/msg/*.msg) interfaces/vision_msgs/CMakeLists.txt \
                    interfaces/vision_msgs/package.xml
 KERNEL_SRC      := $(wildcard mambatrack_ros/model/csrc/*.cpp)
+MODEL_SRC       := $(wildcard mambatrack_ros/model/*.py)
 
 .PHONY: help test demo venv vision_msgs shm-clean clean distclean
 
 help:
 	@echo "make test         set up .venv if needed, lint (ruff), then run the test suite (PYTEST_ARGS=... to narrow it)"
 	@echo "make demo         set up .venv if needed, then run the embedded demo (DEMO_ARGS=... passes options)"
-	@echo "make venv         only the set-up: .venv, vision_msgs, package (compiles the scan kernel)"
+	@echo "make venv         only the set-up: .venv, vision_msgs, package (compiles the scan kernel), ONNX graphs"
 	@echo "make vision_msgs  build vision_msgs into .venv unless it already imports"
 	@echo "make shm-clean    remove Fast DDS shared-memory files left by crashed processes"
 	@echo "make clean        remove build/ and the set-up stamps (keeps .venv)"
@@ -41,7 +42,7 @@ test: venv
 demo: venv
 	$(VENV)/bin/mambatrack-demo $(DEMO_ARGS)
 
-venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/vision_msgs
+venv: $(STAMPS)/deps $(STAMPS)/package $(STAMPS)/onnx $(STAMPS)/vision_msgs
 
 vision_msgs: $(STAMPS)/vision_msgs
 
@@ -51,12 +52,16 @@ $(STAMPS)/deps: requirements.txt
 	@mkdir -p $(@D) && touch $@
 
 # setup.py compiles the scan kernel against the venv's torch, hence no build isolation (whose env has no
-# torch); then the kernel must load, so a broken build fails here and not as a slow tracker later. Last, the
-# shipped weights' ONNX graphs go into the user's cache, so the first node start does not export them.
+# torch); then the kernel must load, so a broken build fails here and not as a slow tracker later.
 $(STAMPS)/package: setup.py setup.cfg package.xml $(KERNEL_SRC) $(STAMPS)/deps
 	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
 	$(VPY) -c "import sys; from mambatrack_ros.model import selective_scan as s; \
 	  s.fast_scan_available() or sys.exit(f'scan kernel: {s.fast_scan_error()}')"
+	@touch $@
+
+# The shipped weights' ONNX graphs go into the user's cache, so the first node start does not export them (about
+# 3 s); again whenever the model code or the weights change, as the cache's keys do.
+$(STAMPS)/onnx: $(MODEL_SRC) mambatrack_ros/weights/tiny.pt $(STAMPS)/package
 	$(VPY) -m mambatrack_ros.model.onnx_parts tiny
 	@touch $@
 
