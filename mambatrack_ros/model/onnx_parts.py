@@ -67,7 +67,7 @@ def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str,
         warnings.simplefilter("ignore")
         torch.onnx.export(module.eval(), examples, buffer, input_names=names, dynamic_axes=axes, dynamo=False)
     graph = buffer.getvalue()
-    if onnx_segments.SCAN_TYPE.encode() in graph and onnx_segments.has_scans(graph):
+    if onnx_segments.SCAN_TYPE.encode() in graph:  # only a scan node names the op; split parses the graph once
         graph = onnx_segments.pack(*onnx_segments.split(graph))
     part = _part(graph, threads, name)
     onnx_cache.store(key, graph)

@@ -45,13 +45,6 @@ class Stage:
     scans: tuple[ScanNode, ...]  # run after this stage's graph
 
 
-def has_scans(graph: bytes) -> bool:
-    """Whether an exported graph holds a ``SCAN_OP`` node (onnx is imported only here and in ``split``)."""
-    import onnx
-
-    return any(_is_scan(node) for node in onnx.load_from_string(graph).graph.node)
-
-
 def split(graph: bytes) -> tuple[list[Stage], list[str], list[str]]:
     """The stages of ``graph`` in the order they run, and the graph's input and output names."""
     import onnx

@@ -316,15 +316,10 @@ class _ScanNode(torch.autograd.Function):
     @staticmethod
     def symbolic(g: Any, *args: Any) -> Any:
         *tensors, delta_softplus = args
-        present = [(name, x) for name, x in zip(SCAN_INPUTS, tensors) if x is not None and not _is_none(x)]
+        present = [(name, x) for name, x in zip(SCAN_INPUTS, tensors) if x is not None]  # None stays Python's
         out = g.op(SCAN_OP, *(x for _, x in present), inputs_s=",".join(name for name, _ in present),
                    delta_softplus_i=int(delta_softplus))
         return out.setType(tensors[0].type().with_dtype(torch.float32))  # u's shape, in fp32
-
-
-def _is_none(value: Any) -> bool:
-    """A traced None (a graph value of NoneType), as the exporter may pass an omitted optional input."""
-    return hasattr(value, "type") and value.type().kind() == "NoneType"
 
 
 def run_scan_node(inputs: dict[str, Tensor], delta_softplus: bool) -> Tensor:
