@@ -102,6 +102,38 @@ def test_a_part_that_fails_to_export_stays_in_torch(caplog) -> None:
     assert isinstance(model.head.size, SingularValues)
 
 
+class UnexportableCMM(torch.nn.Module):
+    """The CMM's output, through an SVD that onnxruntime cannot take (its result is multiplied by zero)."""
+
+    def __init__(self, cmm: torch.nn.Module) -> None:
+        super().__init__()
+        self.cmm = cmm
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        out = self.cmm(*args)
+        return out + 0.0 * torch.linalg.svdvals(out).sum()
+
+
+def test_the_ban_aid_gets_its_own_graph_when_the_fused_path_stays_in_torch(crops, caplog) -> None:
+    config = get_preset("tiny").replace(box="center")
+    reference = build_model(config).eval()
+    torch.nn.init.normal_(reference.backbone.ban.proj.weight, std=0.05)
+    reference.cmm = UnexportableCMM(reference.cmm)
+    swapped = build_model(config).eval()
+    swapped.cmm = UnexportableCMM(swapped.cmm)
+    swapped.load_state_dict(reference.state_dict())
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_parts"):
+        names = use_onnxruntime(swapped)
+    assert "fuse stays in torch" in caplog.text
+    assert names[0] == "backbone.stem" and "backbone.ban" in names and swapped.fuse_runner is None
+    assert isinstance(swapped.backbone.ban, OnnxPart)
+    template, search = crops
+    with torch.inference_mode():
+        text = reference.encode_prompt("the red car").expand(2, -1)
+        want, got = reference(template, search, text), swapped(template, search, text)
+        assert torch.allclose(want["score_map"], got["score_map"], atol=1e-4)
+
+
 def _count_exports(monkeypatch) -> list[str]:
     exported: list[str] = []
     real = torch.onnx.export

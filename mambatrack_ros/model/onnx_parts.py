@@ -17,6 +17,8 @@ import io
 import logging
 import time
 import warnings
+from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
@@ -106,6 +108,46 @@ def _session(graph: bytes, threads: int) -> object:
     return ort.InferenceSession(graph, options, providers=["CPUExecutionProvider"])
 
 
+@dataclass(frozen=True)
+class _Swap:
+    """One part to export: the module, its example inputs, and how the exported part takes its place."""
+
+    module: nn.Module
+    examples: tuple[Tensor, ...]
+    install: Callable[[nn.Module], None]
+    inside: str | None = None
+    """A part whose graph holds this one too: when that part is swapped, this one is not exported."""
+
+
+def _swaps(model: nn.Module) -> dict[str, _Swap]:
+    """What ``use_onnxruntime`` exports, in order: the fused path first, while the parts it reads are still torch's."""
+    cfg = model.config
+    feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
+    side = cfg.template_size // cfg.stride
+    template = torch.zeros(1, cfg.embed_dim, side, side)
+    crop = torch.zeros(1, 3, cfg.search_size, cfg.search_size)
+
+    def replace(name: str) -> Callable[[nn.Module], None]:
+        parent, _, attr = name.rpartition(".")
+        return lambda part: setattr(model.get_submodule(parent), attr, part)
+
+    swaps = {"fuse": _Swap(_Fuse(model), (template, feat, torch.zeros(1, cfg.embed_dim)),
+                           lambda part: setattr(model, "fuse_runner", part)),
+             "backbone.stem": _Swap(model.backbone.stem, (crop,), replace("backbone.stem")),
+             "head.ctr": _Swap(model.head.ctr, (feat,), replace("head.ctr"))}
+    if "center" in cfg.box_parts:
+        swaps["head.offset"] = _Swap(model.head.offset, (feat,), replace("head.offset"))
+        swaps["head.size"] = _Swap(model.head.size, (feat,), replace("head.size"))
+    if model.box is not None:
+        swaps["box"] = _Swap(model.box, (template, feat), replace("box"))
+    if model.backbone.ban is not None:
+        swaps["backbone.ban"] = _Swap(model.backbone.ban, (template, feat), replace("backbone.ban"), inside="fuse")
+    # the enhancer pads its sides to multiples of 4 x mlle_scale, fixed in the trace
+    swaps["mlle"] = _Swap(model.mlle, (crop,),
+                          lambda part: setattr(model, "mlle", SizeGuard(part, model.mlle, 4 * cfg.mlle_scale)))
+    return swaps
+
+
 def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
     """Swap a CPU ``MambaTrack``'s parts for onnxruntime sessions, in place; the names swapped.
 
@@ -122,35 +164,17 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
         (log.warning if runtime == "onnxruntime" else log.info)(
             "onnxruntime is not installed (%s): the whole network runs in torch, slower on the CPU", exc)
         return []
-    start = time.perf_counter()
-    cfg, threads = model.config, torch.get_num_threads()
-    feat = torch.zeros(1, cfg.embed_dim, cfg.feat_size, cfg.feat_size)
-    side = cfg.template_size // cfg.stride
-    template = torch.zeros(1, cfg.embed_dim, side, side)
-    # name: (what is exported, its example inputs); the fused path first, while its parts are still torch's
-    parts = {"fuse": (_Fuse(model), (template, feat, torch.zeros(1, cfg.embed_dim))),
-             "backbone.stem": (model.backbone.stem, (torch.zeros(1, 3, cfg.search_size, cfg.search_size),)),
-             "head.ctr": (model.head.ctr, (feat,))}
-    if "center" in cfg.box_parts:
-        parts.update({"head.offset": (model.head.offset, (feat,)), "head.size": (model.head.size, (feat,))})
-    if model.box is not None:
-        parts["box"] = (model.box, (template, feat))
-    if model.backbone.ban is not None:
-        parts["backbone.ban"] = (model.backbone.ban, (template, feat))
-    parts["mlle"] = (model.mlle, (torch.zeros(1, 3, cfg.search_size, cfg.search_size),))
+    start, threads = time.perf_counter(), torch.get_num_threads()
     swapped, cached = [], 0
-    for name, (module, example) in parts.items():
-        if name == "backbone.ban" and "fuse" in swapped:
-            continue  # inside the fused path's graph
+    for name, swap in _swaps(model).items():
+        if swap.inside in swapped:
+            continue
         try:
-            part, from_cache = export_part(module, example, name, threads)
+            part, from_cache = export_part(swap.module, swap.examples, name, threads)
         except Exception as exc:  # the exporter and onnxruntime raise many types; torch still runs the part
             log.warning("%s stays in torch: its onnxruntime export failed (%s: %s)", name, type(exc).__name__, exc)
             continue
-        if name == "mlle":  # the enhancer pads its sides to multiples of 4 x mlle_scale, fixed in the trace
-            part = SizeGuard(part, module, 4 * cfg.mlle_scale)
-        parent_name, _, attr = name.rpartition(".")
-        setattr(model.get_submodule(parent_name), "fuse_runner" if name == "fuse" else attr, part)
+        swap.install(part)
         swapped.append(name)
         cached += from_cache
     log.info("onnxruntime runs %s (%d threads; %d of %d graphs from the cache, %.1f s)",
