@@ -60,7 +60,7 @@ $(STAMPS)/package: setup.py setup.cfg package.xml $(KERNEL_SRC) $(STAMPS)/deps
 	@touch $@
 
 # The shipped weights' ONNX graphs go into the user's cache, so the first node start does not export them (about
-# 3 s); again whenever the model code or the weights change, as the cache's keys do.
+# 2 s); again whenever the model code or the weights change, as the cache's keys do.
 $(STAMPS)/onnx: $(MODEL_SRC) mambatrack_ros/weights/tiny.pt $(STAMPS)/package
 	$(VPY) -m mambatrack_ros.model.onnx_parts tiny
 	@touch $@

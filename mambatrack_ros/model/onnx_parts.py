@@ -198,7 +198,7 @@ class _Fuse(nn.Module):
 
 def main(argv: list[str] | None = None) -> int:
     """Export a checkpoint's graphs into the cache now, as ``make venv`` does for the shipped weights, so that the
-    first node start on a new machine reads them instead of exporting (3.2 s of a cold start here).
+    first node start on a new machine reads them instead of exporting (about 2 s of a cold start here).
     """
     import argparse
 
