@@ -6,6 +6,7 @@ run continues at the same step as if it had never stopped.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -215,128 +216,154 @@ class _StopFlag:
         self.signal = signal.Signals(signum).name
 
 
+@contextlib.contextmanager
+def _stop_on_signals() -> Iterator[_StopFlag]:
+    """SIGINT and SIGTERM raise the flag while the loop runs (handlers can only be set from the main thread)."""
+    stop = _StopFlag()
+    main = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class _Run:
+    """What a run's steps update, and what ``last.pt`` keeps of it, so that a resumed run is the same run."""
+
+    def __init__(self, cfg: TrainConfig, stage: Stage, d: Dist, state: dict) -> None:
+        self.cfg, self.stage, self.d, self.out = cfg, stage, d, Path(cfg.out)
+        self.module: nn.Module = stage.module
+        if d.world > 1:
+            # parameters that `at_step` freezes and unfreezes get no gradient part of the time
+            self.module = DistributedDataParallel(
+                stage.module, device_ids=[d.device.index] if d.device.type == "cuda" else None,
+                find_unused_parameters=bool(stage.scheduled))
+        self.opt = torch.optim.AdamW(param_groups(stage.module, cfg, stage.scheduled), lr=cfg.lr,
+                                     weight_decay=cfg.weight_decay)
+        self.sched = make_scheduler(self.opt, cfg)
+        self.use_amp = cfg.amp and d.device.type == "cuda"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.use_amp)
+        self.step, self.history, self.best = 0, {"train": [], "val": []}, -math.inf
+        if state:
+            self.opt.load_state_dict(state["optimizer"])
+            self.sched.load_state_dict(state["scheduler"])
+            retime_schedule(self.sched, cfg, state["step"])
+            self.scaler.load_state_dict(state["scaler"])
+            self.step, self.history, self.best = state["step"], state["history"], state.get("best", -math.inf)
+            if stage.aux is not None and "aux" in state:
+                stage.aux.load_state_dict(state["aux"])
+        self.first_step = self.step
+
+    def save(self, name: str) -> Path:
+        path = self.out / name
+        if self.d.main:
+            aux = {"aux": self.stage.aux.state_dict()} if self.stage.aux is not None else {}
+            save_checkpoint(path, self.stage.model, extra={"training": {
+                "config": self.cfg.to_dict(), "step": self.step, "optimizer": self.opt.state_dict(),
+                "scheduler": self.sched.state_dict(), "scaler": self.scaler.state_dict(), "history": self.history,
+                "best": self.best, "version": __version__, **aux}})
+        return path
+
+    def validate(self) -> None:
+        """Score the stage's validation sets (main rank only); ``best.pt`` when the selection metric improved."""
+        if self.stage.validate is None or not self.d.main:
+            return
+        model = self.stage.model
+        model.eval()
+        with torch.no_grad():
+            scores = self.stage.validate(model)
+        model.train()
+        self.history["val"].append({"step": self.step, **scores})
+        log.info("step %d validation %s", self.step, json.dumps({k: round(v, 4) for k, v in scores.items()}))
+        metric = scores.get(self.stage.select_metric, -math.inf)
+        if metric > self.best:
+            self.best = metric
+            self.save("best.pt")
+
+    def train(self, batches: Iterator, stop: _StopFlag) -> None:
+        """Steps until ``cfg.steps``: logs every ``log_every``, validates every ``val_every``, saves ``last.pt``
+        every ``ckpt_every_s``; on a signal, saves and raises ``Interrupted`` at the step boundary.
+        """
+        cfg = self.cfg
+        self.stage.model.train()
+        t_start = t_ckpt = t_log = time.monotonic()
+        window: dict[str, float] = {}
+        while self.step < cfg.steps:
+            if stop.signal:
+                if self.d.main:
+                    log.warning("%s at step %d: saved %s; continue with --resume", stop.signal, self.step,
+                                self.save("last.pt"))
+                teardown_distributed()
+                raise Interrupted(stop.signal)
+            if self.stage.at_step is not None:
+                self.stage.at_step(self.step)
+            for k, v in self._step(next(batches)).items():
+                window[k] = window.get(k, 0.0) + v
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                t_log = self._log(window, t_start, t_log)
+                window = {}
+            if cfg.val_every and self.step % cfg.val_every == 0 and self.step < cfg.steps:
+                self.validate()
+            if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
+                self.save("last.pt")
+                t_ckpt = time.monotonic()
+
+    def _step(self, batch: Any) -> dict[str, float]:
+        """One optimiser step on ``batch``; the stage's statistics and the gradient norm before clipping."""
+        with torch.autocast(device_type=self.d.device.type, dtype=torch.float16, enabled=self.use_amp):
+            loss, stats = self.module(batch)
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.opt)
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.stage.module.parameters(), self.cfg.grad_clip))
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        self.sched.step()
+        self.step += 1
+        return {**{k: float(v) for k, v in stats.items()}, "grad_norm": grad_norm}
+
+    def _log(self, window: dict[str, float], t_start: float, t_log: float) -> float:
+        """The window's means into the history, and one progress line (main rank); returns the time now."""
+        cfg, step = self.cfg, self.step
+        n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
+        mean = {k: v / n for k, v in window.items()}
+        self.history["train"].append({"step": step, **mean})
+        now = time.monotonic()
+        if self.d.main:
+            rate = n * cfg.batch_size / max(now - t_log, 1e-9)
+            eta = (cfg.steps - step) * (now - t_start) / max(step - self.first_step, 1)
+            print(f"[{cfg.stage}] step {step}/{cfg.steps} " + " ".join(f"{k} {v:.4f}" for k, v in mean.items())
+                  + f" lr {self.sched.get_last_lr()[0]:.2e} {rate:.1f} pairs/s eta {eta / 60:.1f} min", flush=True)
+        return now
+
+
 def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage], resume: str = "") -> Path:
     """Train until `cfg.steps`; returns the path of the final checkpoint (`last.pt` under `cfg.out`)."""
     if cfg.threads:  # 0 leaves torch's default, as a plain training script would
         apply_threads(cfg.threads)
     d = setup_distributed()
     log.info("%s stage: rank %d of world %d on %s", cfg.stage, d.rank, d.world, d.device)
-    out = Path(cfg.out)
     if d.main:
-        out.mkdir(parents=True, exist_ok=True)
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed + d.rank)
-    state: dict = {}
-    resumed = None
+    resumed, state = None, {}
     if resume:
         resumed, state = load_training_state(Path(resume), cfg, d.device)
         log.info("resuming %s at step %d", resume, state["step"])
     stage = build_stage(resumed, d)
     stage.model.to(d.device)
-    module = stage.module
-    if d.world > 1:
-        # parameters that `at_step` freezes and unfreezes get no gradient part of the time
-        module = DistributedDataParallel(module, device_ids=[d.device.index] if d.device.type == "cuda" else None,
-                                         find_unused_parameters=bool(stage.scheduled))
-    opt = torch.optim.AdamW(param_groups(stage.module, cfg, stage.scheduled), lr=cfg.lr,
-                            weight_decay=cfg.weight_decay)
-    sched = make_scheduler(opt, cfg)
-    use_amp = cfg.amp and d.device.type == "cuda"
-    scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
-    step, history = 0, {"train": [], "val": []}
-    best = -math.inf
-    if state:
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        retime_schedule(sched, cfg, state["step"])
-        scaler.load_state_dict(state["scaler"])
-        step, history, best = state["step"], state["history"], state.get("best", -math.inf)
-        if stage.aux is not None and "aux" in state:
-            stage.aux.load_state_dict(state["aux"])
+    r = _Run(cfg, stage, d, state)
     per_rank = max(1, cfg.batch_size // d.world)
-    loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(step, cfg.steps, per_rank, d.rank,
+    loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(r.step, cfg.steps, per_rank, d.rank,
                         d.world), num_workers=cfg.workers)
-    batches = iter(loader)
-
-    def save(name: str) -> Path:
-        path = out / name
-        if d.main:
-            save_checkpoint(path, stage.model, extra={"training": {
-                "config": cfg.to_dict(), "step": step, "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(), "scaler": scaler.state_dict(), "history": history,
-                "best": best, "version": __version__,
-                **({"aux": stage.aux.state_dict()} if stage.aux is not None else {})}})
-        return path
-
-    def validate() -> None:
-        nonlocal best
-        if stage.validate is None or not d.main:
-            return
-        stage.model.eval()
-        with torch.no_grad():
-            scores = stage.validate(stage.model)
-        stage.model.train()
-        history["val"].append({"step": step, **scores})
-        log.info("step %d validation %s", step, json.dumps({k: round(v, 4) for k, v in scores.items()}))
-        metric = scores.get(stage.select_metric, -math.inf)
-        if metric > best:
-            best = metric
-            save("best.pt")
-
-    stage.model.train()
-    t_start, t_ckpt, t_log = time.monotonic(), time.monotonic(), time.monotonic()
-    window: dict[str, float] = {}
-    stop = _StopFlag()
-    if threading.current_thread() is threading.main_thread():
-        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        while step < cfg.steps:
-            if stop.signal:
-                if d.main:
-                    log.warning("%s at step %d: saved %s; continue with --resume", stop.signal, step,
-                                save("last.pt"))
-                teardown_distributed()
-                raise Interrupted(stop.signal)
-            if stage.at_step is not None:
-                stage.at_step(step)
-            batch = next(batches)
-            with torch.autocast(device_type=d.device.type, dtype=torch.float16, enabled=use_amp):
-                loss, stats = module(batch)
-            opt.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(opt)
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(stage.module.parameters(), cfg.grad_clip))
-            scaler.step(opt)
-            scaler.update()
-            sched.step()
-            step += 1
-            stats = {**stats, "grad_norm": grad_norm}
-            for k, v in stats.items():
-                window[k] = window.get(k, 0.0) + float(v)
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                n = cfg.log_every if step % cfg.log_every == 0 else step % cfg.log_every
-                mean = {k: v / n for k, v in window.items()}
-                history["train"].append({"step": step, **mean})
-                window = {}
-                now = time.monotonic()
-                if d.main:
-                    rate = n * cfg.batch_size / max(now - t_log, 1e-9)
-                    eta = (cfg.steps - step) * (now - t_start) / max(step - (state.get("step", 0)), 1)
-                    print(f"[{cfg.stage}] step {step}/{cfg.steps} " + " ".join(f"{k} {v:.4f}" for k, v in mean.items())
-                          + f" lr {sched.get_last_lr()[0]:.2e} {rate:.1f} pairs/s eta {eta / 60:.1f} min", flush=True)
-                t_log = now
-            if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps:
-                validate()
-            if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
-                save("last.pt")
-                t_ckpt = time.monotonic()
-    finally:
-        if threading.current_thread() is threading.main_thread():
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-    validate()
-    final = save("last.pt")
+    with _stop_on_signals() as stop:
+        r.train(iter(loader), stop)
+    r.validate()
+    final = r.save("last.pt")
     if d.main:
-        write_curves(history, out, cfg.stage)
+        write_curves(r.history, r.out, cfg.stage)
     if d.world > 1:
         dist.barrier()
     teardown_distributed()
