@@ -224,6 +224,22 @@ def test_the_cache_keeps_the_most_recently_used_graphs(monkeypatch, tmp_path) ->
     assert onnx_cache.load("key0") is None and onnx_cache.load("key5") == b"graph"
 
 
+def test_without_onnx_an_uncached_part_stays_in_torch_with_one_warning(monkeypatch, tmp_path, crops, caplog) -> None:
+    monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx raises ImportError, as when it is not installed
+    exports = _count_exports(monkeypatch)
+    model = build_model(get_preset("tiny")).eval()
+    with caplog.at_level(logging.WARNING, logger="mambatrack_ros.model.onnx_parts"):
+        assert use_onnxruntime(model) == []
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "pip install onnx" in warnings[0].getMessage(), caplog.text
+    assert all(name in warnings[0].getMessage() for name in expected_parts(model) + ["backbone.ban"])
+    assert exports == []  # nothing was traced in vain
+    template, search = crops
+    with torch.inference_mode():
+        assert model(template, search, model.encode_prompt("a boat").expand(2, -1))["score_map"].isfinite().all()
+
+
 def test_a_start_from_the_cache_needs_no_onnx_package(monkeypatch, tmp_path, crops) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
     torch.manual_seed(5)

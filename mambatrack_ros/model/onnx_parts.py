@@ -62,6 +62,10 @@ def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str,
         except Exception as exc:  # a truncated or foreign file: onnx and onnxruntime raise their own types
             log.warning("%s: the cached ONNX graph does not load (%s: %s); exporting it again", name,
                         type(exc).__name__, exc)
+    try:  # before tracing: torch's exporter traces the whole module, then fails for want of onnx
+        import onnx  # noqa: F401
+    except ImportError as exc:
+        raise OnnxMissing(str(exc)) from exc
     buffer = io.BytesIO()
     names = [f"x{i}" for i in range(len(examples))]
     axes = {n: {0: "batch", 2: "height", 3: "width"} if x.dim() == 4 else {0: "batch"} for n, x in zip(names, examples)}
@@ -74,6 +78,10 @@ def export_part(module: nn.Module, examples: tuple[Tensor, ...], name: str,
     part = _part(graph, threads, name)
     onnx_cache.store(key, graph)
     return part, False
+
+
+class OnnxMissing(ImportError):
+    """A part's graph is not in the cache, and exporting it needs the ``onnx`` package, which is not installed."""
 
 
 def _part(graph: bytes, threads: int, name: str) -> OnnxPart | SegmentedPart:
@@ -165,18 +173,24 @@ def use_onnxruntime(model: nn.Module, runtime: str = "auto") -> list[str]:
             "onnxruntime is not installed (%s): the whole network runs in torch, slower on the CPU", exc)
         return []
     start, threads = time.perf_counter(), torch.get_num_threads()
-    swapped, cached = [], 0
+    swapped, cached, unexported = [], 0, []
     for name, swap in _swaps(model).items():
         if swap.inside in swapped:
             continue
         try:
             part, from_cache = export_part(swap.module, swap.examples, name, threads)
+        except OnnxMissing:
+            unexported.append(name)
+            continue
         except Exception as exc:  # the exporter and onnxruntime raise many types; torch still runs the part
             log.warning("%s stays in torch: its onnxruntime export failed (%s: %s)", name, type(exc).__name__, exc)
             continue
         swap.install(part)
         swapped.append(name)
         cached += from_cache
+    if unexported:
+        log.warning("%s stay in torch, slower: their ONNX graphs are not in the cache, and exporting them needs the "
+                    "onnx package: pip install onnx", ", ".join(unexported))
     log.info("onnxruntime runs %s (%d threads; %d of %d graphs from the cache, %.1f s)",
              ", ".join(swapped) or "nothing", threads, cached, len(swapped), time.perf_counter() - start)
     return swapped
