@@ -135,21 +135,23 @@ def _swaps(model: nn.Module) -> dict[str, _Swap]:
     template = torch.zeros(1, cfg.embed_dim, side, side)
     crop = torch.zeros(1, 3, cfg.search_size, cfg.search_size)
 
-    def replace(name: str) -> Callable[[nn.Module], None]:
+    def replaced(name: str, *examples: Tensor, inside: str | None = None) -> _Swap:
+        """The submodule at ``name``, whose exported part takes its place there."""
         parent, _, attr = name.rpartition(".")
-        return lambda part: setattr(model.get_submodule(parent), attr, part)
+        return _Swap(model.get_submodule(name), examples,
+                     lambda part: setattr(model.get_submodule(parent), attr, part), inside)
 
     swaps = {"fuse": _Swap(_Fuse(model), (template, feat, torch.zeros(1, cfg.embed_dim)),
                            lambda part: setattr(model, "fuse_runner", part)),
-             "backbone.stem": _Swap(model.backbone.stem, (crop,), replace("backbone.stem")),
-             "head.ctr": _Swap(model.head.ctr, (feat,), replace("head.ctr"))}
+             "backbone.stem": replaced("backbone.stem", crop),
+             "head.ctr": replaced("head.ctr", feat)}
     if "center" in cfg.box_parts:
-        swaps["head.offset"] = _Swap(model.head.offset, (feat,), replace("head.offset"))
-        swaps["head.size"] = _Swap(model.head.size, (feat,), replace("head.size"))
+        swaps["head.offset"] = replaced("head.offset", feat)
+        swaps["head.size"] = replaced("head.size", feat)
     if model.box is not None:
-        swaps["box"] = _Swap(model.box, (template, feat), replace("box"))
+        swaps["box"] = replaced("box", template, feat)
     if model.backbone.ban is not None:
-        swaps["backbone.ban"] = _Swap(model.backbone.ban, (template, feat), replace("backbone.ban"), inside="fuse")
+        swaps["backbone.ban"] = replaced("backbone.ban", template, feat, inside="fuse")
     # the enhancer pads its sides to multiples of 4 x mlle_scale, fixed in the trace
     swaps["mlle"] = _Swap(model.mlle, (crop,),
                           lambda part: setattr(model, "mlle", SizeGuard(part, model.mlle, 4 * cfg.mlle_scale)))
