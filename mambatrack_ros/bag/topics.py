@@ -16,7 +16,6 @@ IMAGE_TYPES = (IMAGE_TYPE, COMPRESSED_TYPE)
 STRING_TYPE = "std_msgs/msg/String"
 ROI_TYPE = "sensor_msgs/msg/RegionOfInterest"
 DETECTION_TYPE = "vision_msgs/msg/Detection2D"
-DETECTIONS_TYPE = "vision_msgs/msg/Detection2DArray"
 
 GROUNDTRUTH_ID = "groundtruth"
 """Detection2D.id of ground-truth boxes."""

@@ -6,10 +6,9 @@ tensors are the sampler's job, so every source is cropped exactly like the track
 """
 from __future__ import annotations
 
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 from typing import Sequence as Seq
 
 import cv2
@@ -132,25 +131,3 @@ class PatchSource:
         ncx, ncy = m @ np.array([cx, cy, 1.0])
         return RawPair(img, (x, y, bw, bh), warped, (ncx - bw * scale / 2, ncy - bh * scale / 2, bw * scale,
                                                      bh * scale), GENERIC_PROMPT, self.daylight)
-
-
-class SyntheticSource:
-    """Generated night flights, made on demand: now and then a fresh seed, so a long run keeps seeing new
-    sequences while only the last `cache` of them sit in memory (generating costs far more than a crop).
-    """
-
-    def __init__(self, name: str, make: Callable[[int], Clip], seed0: int, cache: int = 8,
-                 fresh_prob: float = 0.02, max_gap: int = 60):
-        self.name, self.make, self.max_gap, self.fresh_prob = name, make, max_gap, fresh_prob
-        self.next_seed, self._cache_size = seed0, cache
-        self._cache: OrderedDict[int, ClipSource] = OrderedDict()
-
-    def sample(self, rng: np.random.Generator) -> RawPair:
-        if len(self._cache) < self._cache_size or rng.random() < self.fresh_prob:
-            self._cache[self.next_seed] = ClipSource(f"{self.name}:{self.next_seed}", [self.make(self.next_seed)],
-                                                     self.max_gap)
-            self.next_seed += 1
-            if len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
-        keys = list(self._cache)
-        return self._cache[keys[int(rng.integers(len(keys)))]].sample(rng)
