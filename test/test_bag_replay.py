@@ -62,6 +62,21 @@ def test_replay_is_deterministic_and_writes_inputs_and_outputs(config, flight_ba
         assert means["network"] > 0 and means["write"] > 0 and means["read"] > 0
 
 
+def test_a_bare_mcap_file_replays_and_its_copied_topics_get_their_type_hashes(config, flight_bag, tmp_path):
+    """A .mcap without its metadata.yaml (another recorder's, or one copied out of its folder) has the
+    definitions but no type hashes; the output bag, a rosbag2 bag, must still carry them."""
+    bare = tmp_path / "flight.mcap"
+    bare.write_bytes(next(flight_bag.glob("*.mcap")).read_bytes())
+    with BagReader(bare) as r:
+        assert r.connection(T.PROMPT).digest == "", "a bare file carries no hashes: else this tests nothing"
+    summary = replay(bare, tmp_path / "out", config, progress=False)
+    assert summary.frames == 4 and summary.prompt == FLIGHT.prompt
+    with BagReader(flight_bag) as original, BagReader(tmp_path / "out") as out:
+        for topic in (T.IMAGE, T.PROMPT, T.ROI, T.GROUNDTRUTH):
+            assert out.connection(topic).digest == original.connection(topic).digest
+        assert out.counts[T.DETECTIONS] == 4
+
+
 def test_truncated_image_is_rejected_with_a_warning_and_the_replay_goes_on(config, tmp_path, caplog):
     with BagWriter(tmp_path / "cut") as w:
         w.add_topic(T.IMAGE, T.IMAGE_TYPE)

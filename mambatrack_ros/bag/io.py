@@ -73,6 +73,17 @@ def typestore() -> Typestore:
     return store
 
 
+def _rihs01(msgdef: Any, msgtype: str) -> str:
+    """The type hash of a copied definition. A bare .mcap file (no metadata.yaml beside it, as other recorders
+    and a copied-out file leave it) has the definitions but not their hashes, which a rosbag2 bag must carry.
+    """
+    if msgdef.format.name != "MSG":
+        return typestore().hash_rihs01(msgtype)  # an IDL definition: only a type this store knows has a hash
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg(msgdef.data, msgtype))
+    return store.hash_rihs01(msgtype)
+
+
 @lru_cache(maxsize=None)
 def message_class(msgtype: str) -> type:
     """The rclpy class of a rosbag2 type name (``pkg/msg/Name``); BagError when not installed."""
@@ -220,11 +231,13 @@ class BagWriter:
             return
         try:
             if like is not None and like.msgdef.data:
-                conn = self._writer.add_connection(topic, msgtype, msgdef=like.msgdef.data, rihs01=like.digest)
+                conn = self._writer.add_connection(topic, msgtype, msgdef=like.msgdef.data,
+                                                   rihs01=like.digest or _rihs01(like.msgdef, msgtype))
             else:
                 conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
         except Exception as err:
-            raise BagError(f"bag {self.path}: cannot add topic {topic} of type {msgtype} ({err})") from err
+            raise BagError(f"bag {self.path}: cannot add topic {topic} of type {msgtype} "
+                           f"({type(err).__name__}: {err})") from err
         self._connections[topic] = conn
 
     def write(self, topic: str, stamp_ns: int, msg: Any) -> None:
