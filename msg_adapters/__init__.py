@@ -10,6 +10,7 @@ from .image import (
     frame_of,
     image_to_array,
     image_to_rgb,
+    parse_scale_16bit,
     rgb_to_compressed,
     rgb_to_image,
 )
@@ -21,5 +22,6 @@ __all__ = [
     "MessageFieldError", "ImageFormatError", "SUPPORTED_ENCODINGS", "OUTPUT_ENCODINGS",
     "make_header", "stamp_ns", "stamp_to_time", "copy_header", "header_of", "message_stamp_ns", "make_clock",
     "image_to_array", "image_to_rgb", "array_to_image", "rgb_to_image", "compressed_to_rgb", "rgb_to_compressed",
-    "frame_of", "roi_to_box", "box_to_roi", "make_string", "string_text", "answer", "requested_flag",
+    "parse_scale_16bit", "frame_of", "roi_to_box", "box_to_roi", "make_string", "string_text", "answer",
+    "requested_flag",
 ]

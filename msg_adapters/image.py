@@ -7,6 +7,7 @@ slow path that ROS users keep hitting (rosidl_python#156).
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import cv2
@@ -101,16 +102,58 @@ def image_to_array(msg: Image) -> np.ndarray:
     return rows.reshape(_native_shape(spec, height, width))
 
 
-def image_to_rgb(msg: Image) -> np.ndarray:
+_AUTO_PERCENTILES = (1.0, 99.0)
+_AUTO_SAMPLE_STEP = 4  # percentiles from every 4th row and column: 1/16 of a frame says as much about its range
+
+
+def parse_scale_16bit(text: str) -> tuple[int, int] | None:
+    """The fixed range of counts that ``text`` names: None for "auto", (0, 65535) for "full", (LO, HI) for "LO,HI".
+
+    Raises ValueError naming what is accepted.
+    """
+    text = text.strip()
+    if text == "auto":
+        return None
+    if text == "full":
+        return (0, 65535)
+    counts = re.fullmatch(r"(\d+)\s*,\s*(\d+)", text, re.ASCII)
+    if counts is not None:
+        low, high = int(counts[1]), int(counts[2])
+        if low < high <= 65535:
+            return (low, high)
+    raise ValueError(f"16-bit scaling must be auto, full or LO,HI with 0 <= LO < HI <= 65535, got {text!r}")
+
+
+def _to_8bit(native: np.ndarray, counts: tuple[int, int] | None) -> np.ndarray:
+    """16-bit values onto 0-255 linearly between ``counts`` (clipped outside), or between the frame's own 1st and
+    99th percentiles when None.
+
+    Full range is the wrong default for the 16-bit cameras a night drone carries: a thermal core's raw counts span a
+    few thousand of the 65536 (14-bit cores, radiometric units), and so do 12-bit sensors; scaled by 255/65535 such a
+    frame has a few grey levels left (9 for 2040 counts), too few to track on. The per-frame stretch is what a
+    thermal camera's own AGC does for its 8-bit output.
+    """
+    if counts is None:
+        sample = native[::_AUTO_SAMPLE_STEP, ::_AUTO_SAMPLE_STEP].ravel()
+        cumulative = np.cumsum(np.bincount(sample, minlength=65536))  # a histogram: 4x faster than np.percentile
+        low, high = (int(v) for v in np.searchsorted(cumulative, [p / 100.0 * sample.size for p in _AUTO_PERCENTILES]))
+        high = max(high, low + 1)
+    else:
+        low, high = counts
+    # saturates at 0, so counts under LO go black (a bare int would subtract from the first channel only)
+    shifted = cv2.subtract(native, (float(low),) * 4) if low else native
+    return cv2.convertScaleAbs(shifted, alpha=255.0 / (high - low))  # saturates at 255 above HI
+
+
+def image_to_rgb(msg: Image, scale_16bit: tuple[int, int] | None = None) -> np.ndarray:
     """A frame (H, W, 3) uint8 RGB, C-contiguous. For contiguous rgb8 it shares memory with ``msg.data``.
 
-    16-bit values map to 8 bits by the full-range scale 255/65535 (65535 -> 255, no per-frame stretch), so a
-    fixed sensor range keeps a fixed brightness from frame to frame.
+    16-bit encodings map to 8 bits by ``scale_16bit`` (`parse_scale_16bit`; None = each frame's own range).
     """
     spec = _spec(msg.encoding)
     native = image_to_array(msg)
     if spec.depth == 2:
-        native = cv2.convertScaleAbs(native, alpha=255.0 / 65535.0)
+        native = _to_8bit(native, scale_16bit)
     if spec.to_rgb is None:
         return np.ascontiguousarray(native)
     return cv2.cvtColor(np.ascontiguousarray(native), spec.to_rgb)
@@ -171,8 +214,10 @@ def _compressed_channel_order(fmt: str) -> str:
     return "rgb" if tail.startswith("rgb") else "bgr"
 
 
-def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
-    """A frame (H, W, 3) uint8 RGB from a JPEG or PNG CompressedImage (8 or 16 bit, grey, colour or alpha)."""
+def compressed_to_rgb(msg: CompressedImage, scale_16bit: tuple[int, int] | None = None) -> np.ndarray:
+    """A frame (H, W, 3) uint8 RGB from a JPEG or PNG CompressedImage (8 or 16 bit, grey, colour or alpha); 16-bit
+    PNGs map to 8 bits as in `image_to_rgb`.
+    """
     fmt = str(msg.format).strip().lower()
     if "compresseddepth" in fmt:
         raise ImageFormatError(_CIMG, "format", msg.format, "compressedDepth is not supported; send jpeg or png")
@@ -189,7 +234,7 @@ def compressed_to_rgb(msg: CompressedImage) -> np.ndarray:
     if decoded is None or decoded.size == 0:
         raise ImageFormatError(_CIMG, "data", f"{data.size} bytes", f"not a decodable {fmt or 'jpeg/png'} image")
     if decoded.dtype == np.uint16:
-        decoded = cv2.convertScaleAbs(decoded, alpha=255.0 / 65535.0)
+        decoded = _to_8bit(decoded, scale_16bit)
     elif decoded.dtype != np.uint8:
         raise ImageFormatError(_CIMG, "data", str(decoded.dtype), "only 8 and 16 bit images are supported")
     if decoded.ndim == 2 or decoded.shape[2] == 1:
@@ -221,8 +266,8 @@ def rgb_to_compressed(frame: np.ndarray, header: Header | None = None, fmt: str 
     return msg
 
 
-def frame_of(msg) -> np.ndarray:
+def frame_of(msg, scale_16bit: tuple[int, int] | None = None) -> np.ndarray:
     """The RGB frame of an Image or CompressedImage (or their msg_adapters.cdr views), whichever it is."""
     if hasattr(msg, "format"):
-        return compressed_to_rgb(msg)
-    return image_to_rgb(msg)
+        return compressed_to_rgb(msg, scale_16bit)
+    return image_to_rgb(msg, scale_16bit)

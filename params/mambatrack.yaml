@@ -34,6 +34,7 @@ mambatrack:
     # Inputs
     image_reliability: best_effort   # best_effort (matches any camera) | reliable (lossless bag playback)
     subscribe_compressed: false      # also subscribe to image/compressed
+    scale_16bit: auto                # 16-bit images (thermal, mono16, rgb16) to 8-bit: auto (each frame's 1st-99th percentile) | full (0-65535) | LO,HI counts
     initial_roi: [0.0, 0.0, 0.0, 0.0]  # x, y, w, h in pixels to start on the first frame; all zero = none
     initial_prompt: ""               # prompt until one arrives on the `prompt` topic
     max_prompt_length: 1000          # characters, >= 1

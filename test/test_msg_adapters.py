@@ -17,6 +17,7 @@ from msg_adapters import (
     image_to_array,
     image_to_rgb,
     make_header,
+    parse_scale_16bit,
     rgb_to_compressed,
     rgb_to_image,
     roi_to_box,
@@ -83,11 +84,65 @@ def test_16bit_mono_honours_byte_order_and_padding(rgb, encoding, big):
     msg = _raw_image(gray16, encoding, pad=4, big=big)
     np.testing.assert_array_equal(image_to_array(msg), gray16)
     expected = cv2.cvtColor(cv2.convertScaleAbs(gray16, alpha=255 / 65535), cv2.COLOR_GRAY2RGB)
-    np.testing.assert_array_equal(image_to_rgb(msg), expected)
+    np.testing.assert_array_equal(image_to_rgb(msg, parse_scale_16bit("full")), expected)
     # array_to_image writes the same bytes the hand-built message has
     written = array_to_image(gray16, encoding, step=msg.step, is_bigendian=big)
     np.testing.assert_array_equal(image_to_array(written), gray16)
     assert written.is_bigendian == int(big)
+
+
+def _thermal(rgb: np.ndarray) -> np.ndarray:
+    """Counts as a thermal core gives them: a band of 2040 of the 65536 (7000-9040), here the photo's grey levels."""
+    return 7000 + cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.uint16) * 8
+
+
+def test_auto_16bit_scaling_stretches_each_frame_and_full_range_leaves_a_thermal_band_a_few_grey_levels(rgb):
+    counts = _thermal(rgb)
+    msg = _raw_image(counts, "mono16", pad=2)
+    full = image_to_rgb(msg, parse_scale_16bit("full"))[..., 0]
+    assert len(np.unique(full)) <= 9  # 2040 counts * 255 / 65535: what a tracker would be given
+    auto = image_to_rgb(msg)[..., 0]  # auto is the default
+    low, high = np.percentile(counts, (1, 99))
+    assert (auto[counts <= low] <= 3).all() and (auto[counts >= high] >= 252).all()
+    assert len(np.unique(auto)) > 4 * len(np.unique(full))
+    order = np.argsort(counts, axis=None, kind="stable")
+    assert (np.diff(auto.ravel()[order].astype(int)) >= 0).all(), "the stretch keeps the order of the counts"
+    brighter = _raw_image(counts + 3000, "mono16")  # the same scene warmer: AGC gives the same picture
+    assert np.abs(image_to_rgb(brighter).astype(int) - image_to_rgb(msg).astype(int)).max() <= 1
+
+
+@pytest.mark.parametrize("encoding", ["mono16", "rgb16", "bgra16"])
+def test_a_fixed_16bit_range_clips_outside_it_in_every_channel(rgb, encoding):
+    counts = _thermal(rgb)
+    channels = {"mono16": 1, "rgb16": 3, "bgra16": 4}[encoding]
+    native = counts if channels == 1 else np.repeat(counts[..., None], channels, axis=2)
+    out = image_to_rgb(_raw_image(native, encoding), parse_scale_16bit("7500,8500"))
+    expected = np.clip(np.round((counts.astype(float) - 7500) * 255 / 1000), 0, 255)
+    for channel in range(3):
+        np.testing.assert_allclose(out[..., channel], expected, atol=1)
+    assert (out[counts <= 7500] == 0).all() and (out[counts >= 8500] == 255).all()
+
+
+def test_a_16bit_png_is_scaled_as_a_raw_16bit_image(rgb):
+    counts = _thermal(rgb)
+    _, buf = cv2.imencode(".png", counts)
+    png = CompressedImage(format="16UC1; png compressed mono16", data=buf.tobytes())
+    raw = _raw_image(counts, "16UC1")
+    for scale in ("auto", "full", "7000,8000"):
+        np.testing.assert_array_equal(compressed_to_rgb(png, parse_scale_16bit(scale)),
+                                      image_to_rgb(raw, parse_scale_16bit(scale)))
+
+
+@pytest.mark.parametrize("text,counts", [("auto", None), ("full", (0, 65535)), ("7000,9000", (7000, 9000)),
+                                         (" 100 , 200 ", (100, 200)), ("0,65535", (0, 65535))])
+def test_16bit_scaling_is_parsed(text, counts):
+    assert parse_scale_16bit(text) == counts
+
+
+@pytest.mark.parametrize("text", ["", "Auto", "9000,7000", "5,5", "1,70000", "-1,100", "a,b", "1,2,3", "7000"])
+def test_a_bad_16bit_scaling_is_refused_with_what_is_accepted(text):
+    with pytest.raises(ValueError, match=r"auto, full or LO,HI with 0 <= LO < HI <= 65535"):
+        parse_scale_16bit(text)
 
 
 def _mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
@@ -175,7 +230,8 @@ def test_compressed_png_is_lossless_and_jpeg_close(rgb):
 def test_compressed_grey_16bit_and_rgb_order(rgb):
     gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
     _, buf = cv2.imencode(".png", gray.astype(np.uint16) * 257)
-    out = compressed_to_rgb(CompressedImage(format="16UC1; png compressed mono16", data=buf.tobytes()))
+    out = compressed_to_rgb(CompressedImage(format="16UC1; png compressed mono16", data=buf.tobytes()),
+                            parse_scale_16bit("full"))
     np.testing.assert_array_equal(out, cv2.cvtColor(gray, cv2.COLOR_GRAY2RGB))
     _, buf = cv2.imencode(".png", rgb)  # an RGB-ordered encoder, declared as such
     np.testing.assert_array_equal(compressed_to_rgb(CompressedImage(format="png compressed rgb8",

@@ -8,6 +8,8 @@ from __future__ import annotations
 import statistics
 import time
 
+import cv2
+import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import Parameter as ParameterMsg
@@ -22,7 +24,17 @@ from std_srvs.srv import SetBool, Trigger
 from vision_msgs.msg import Detection2DArray
 
 from mambatrack_ros.runtime_threads import DEFAULT_THREADS
-from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image, stamp_ns
+from msg_adapters import (
+    array_to_image,
+    box_to_roi,
+    image_to_rgb,
+    make_header,
+    make_string,
+    parse_scale_16bit,
+    rgb_to_compressed,
+    rgb_to_image,
+    stamp_ns,
+)
 from msg_adapters.detections import detections_to_tracks
 from msg_adapters.diagnostics import read_diagnostics
 
@@ -192,6 +204,40 @@ def test_debug_and_enhanced_images_carry_the_image_header(harness):
     finally:
         harness.client.stop_collecting(debug)
         harness.client.stop_collecting(enhanced)
+
+
+def test_16bit_images_become_8bit_by_the_scale_16bit_parameter(harness):
+    """A thermal camera's mono16 counts (a band of 2040 of 65536), seen through the debug image's frame."""
+    debug = harness.client.collect(Image, "debug_image", RELIABLE, maxlen=20)
+    counts = 7000 + cv2.cvtColor(moving_square(5), cv2.COLOR_RGB2GRAY).astype(np.uint16) * 8
+
+    def seen(scale: str) -> np.ndarray:
+        deadline = time.monotonic() + 90
+        while True:  # the node draws debug images only once it has seen our subscription
+            stamp = time.time_ns()
+            harness.sent.add(stamp)
+            harness.result(array_to_image(counts, "mono16", make_header(stamp, "camera")))
+            try:
+                wait_until(lambda: any(stamp_ns(m.header) == stamp for m in debug.messages), 3.0, what=scale)
+                return image_to_rgb(next(m for m in debug.messages if stamp_ns(m.header) == stamp))
+            except AssertionError:
+                assert time.monotonic() < deadline, f"no debug image with scale_16bit {scale}"
+
+    def share_equal(picture: np.ndarray, scale: str) -> float:  # the overlay covers the rest
+        return float((picture == image_to_rgb(array_to_image(counts, "mono16"), parse_scale_16bit(scale))).mean())
+
+    try:
+        for scale in ("auto", "full", "7000,8000"):
+            ok, reason = harness.set_parameter("scale_16bit", scale)
+            assert ok, reason
+            picture = seen(scale)
+            others = [share_equal(picture, other) for other in ("auto", "full", "7000,8000") if other != scale]
+            assert share_equal(picture, scale) > 0.8 and max(others) < 0.2, (scale, others)
+        ok, reason = harness.set_parameter("scale_16bit", "9000,7000")
+        assert not ok and "scale_16bit" in reason and "LO < HI" in reason, reason
+    finally:
+        harness.client.stop_collecting(debug)
+        assert harness.set_parameter("scale_16bit", "auto")[0]
 
 
 def test_disable_stops_output_and_enable_resumes(harness):

@@ -33,7 +33,14 @@ from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
 from mambatrack_ros.tracking.options import TrackerConfig, add_tracker_arguments, tracker_config_from
 from mambatrack_ros.tracking.state import TrackState
 from mambatrack_ros.types import Box
-from msg_adapters import ImageFormatError, MessageFieldError, message_stamp_ns, roi_to_box, string_text
+from msg_adapters import (
+    ImageFormatError,
+    MessageFieldError,
+    message_stamp_ns,
+    parse_scale_16bit,
+    roi_to_box,
+    string_text,
+)
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.detections import detection_to_track, detections_to_tracks
 
@@ -158,6 +165,7 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
            roi_topic: str | None = None, roi: Box | None = None, groundtruth_topic: str | None = None,
            want_enhanced: bool = False, want_debug: bool = False, storage: str = "mcap",
            max_frames: int | None = None, progress: bool = True, copy_images: bool = True,
+           scale_16bit: tuple[int, int] | None = None,
            on_frame: Callable[[int, object], None] | None = None) -> ReplaySummary:
     """Replay ``bag`` through a fresh pipeline; write ``output`` unless it is None.
 
@@ -165,6 +173,7 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
     ground-truth box starts the track. ``on_frame(stamp_ns, PipelineOutput)`` sees every frame.
     ``copy_images=False`` leaves the input image topic out of the output bag (the other input topics and
     the outputs stay): copying a 1280x720 rgb8 frame into an mcap bag costs several milliseconds.
+    ``scale_16bit``: how 16-bit images become 8-bit (`msg_adapters.parse_scale_16bit`; None = per frame).
     """
     with BagReader(bag) as reader:
         img_topic = choose_image_topic(reader, image_topic)
@@ -179,7 +188,7 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
                            f"{T.GROUNDTRUTH} topic; give one with --roi x,y,w,h")
         if output is not None and Path(output).exists():
             raise BagError(f"output bag {output} already exists; choose another with -o or remove it")
-        pipeline = TrackingPipeline(tracker_config, initial_box=roi, prompt=prompt or "")
+        pipeline = TrackingPipeline(tracker_config, initial_box=roi, prompt=prompt or "", scale_16bit=scale_16bit)
         summary = ReplaySummary(str(reader.path), None if output is None else str(output), img_topic,
                                 prompt or "")
         writer = None if output is None else BagThread(output, storage, strict=True, max_queue=WRITE_QUEUE)
@@ -345,6 +354,13 @@ def parse_box(text: str) -> Box:
         raise argparse.ArgumentTypeError(f"expected four numbers x,y,w,h, got {text!r}") from None
 
 
+def _scale_16bit(text: str) -> tuple[int, int] | None:
+    try:
+        return parse_scale_16bit(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def default_output(bag: Path) -> Path:
     stem = bag.stem if bag.is_file() else bag.name
     return bag.parent / f"{stem}_replay"
@@ -368,6 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug-image", action="store_true", help=f"also write the annotated frames ({T.DEBUG})")
     p.add_argument("--no-images", action="store_true", help="leave the input images out of the output bag "
                    "(the other input topics and the outputs stay; much less to write for large frames)")
+    p.add_argument("--scale-16bit", type=_scale_16bit, default="auto", help="how 16-bit images (mono16, rgb16, "
+                   "16-bit PNG; thermal cameras) become 8-bit: auto (each frame between its 1st and 99th percentile), "
+                   "full (0-65535) or LO,HI (a fixed range of counts)")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
     p.add_argument("--summary-json", type=Path, help="also write the summary as JSON here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -387,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          prompt_topic=args.prompt_topic, prompt=args.prompt, roi_topic=args.roi_topic,
                          roi=args.roi, groundtruth_topic=args.groundtruth_topic, want_enhanced=args.enhanced,
                          want_debug=args.debug_image, storage=args.storage, max_frames=args.max_frames,
-                         copy_images=not args.no_images,
+                         copy_images=not args.no_images, scale_16bit=args.scale_16bit,
                          progress=not args.quiet)
     except (BagError, ValueError, OSError) as err:
         print(f"mambatrack-replay: error: {err}", file=sys.stderr)

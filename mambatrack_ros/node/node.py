@@ -135,7 +135,7 @@ class MambaTrackNode(LifecycleNode):
             settings = settings_from_values(self._parameter_values())
             self._threads = apply_threads(settings.threads)  # before the model's first op
             pipeline = TrackingPipeline(settings.tracker, settings.initial_roi, settings.initial_prompt,
-                                        settings.max_prompt_length)
+                                        settings.max_prompt_length, scale_16bit=settings.scale_16bit)
             pipeline.warm_up()
         except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA asked for but absent
             self._configure_error = err
@@ -316,6 +316,7 @@ class MambaTrackNode(LifecycleNode):
                 return SetParametersResult(successful=False, reason=f"cannot apply tracker settings: {err}")
         self._settings = new
         self._pipeline.max_prompt_chars = new.max_prompt_length
+        self._pipeline.scale_16bit = new.scale_16bit
         if self.active:
             if (new.image_reliability, new.subscribe_compressed) != (old.image_reliability, old.subscribe_compressed):
                 self._subscribe_images()

@@ -15,11 +15,16 @@ from mambatrack_ros.node.qos import RELIABILITY
 from mambatrack_ros.pipeline import DEFAULT_MAX_PROMPT_CHARS, InputError, check_box, check_prompt
 from mambatrack_ros.tracking.options import OPTIONS, Option, TrackerConfig
 from mambatrack_ros.types import Box
+from msg_adapters import parse_scale_16bit
 
 _NODE_OPTIONS = (
     Option("image_reliability", str, "best_effort", "QoS reliability of image subscriptions: best_effort "
            "(matches any camera) or reliable (lossless bag playback).", choices=tuple(RELIABILITY)),
     Option("subscribe_compressed", bool, False, "Also subscribe to image/compressed (sensor_msgs/CompressedImage)."),
+    Option("scale_16bit", str, "auto", "How 16-bit images (mono16, 16UC1, rgb16, ..., 16-bit PNG) become 8-bit: auto "
+           "(each frame between its 1st and 99th percentile, as a thermal camera's AGC), full (0-65535 onto 0-255) or "
+           "LO,HI (a fixed range of counts, e.g. 7000,9000 for a radiometric camera).",
+           accepts="auto, full or LO,HI (0 <= LO < HI <= 65535)"),
     Option("initial_roi", list, [0.0, 0.0, 0.0, 0.0], "x, y, w, h in pixels to start on the first frame; all "
            "zero = none.", accepts="4 numbers [x, y, w, h]"),
     Option("initial_prompt", str, "", "Prompt used until one arrives on the prompt topic; empty = none."),
@@ -47,6 +52,8 @@ class NodeSettings:
     tracker: TrackerConfig
     image_reliability: str
     subscribe_compressed: bool
+    scale_16bit: tuple[int, int] | None
+    """The fixed range of counts, None = per frame (`msg_adapters.parse_scale_16bit`)."""
     initial_roi: Box | None
     initial_prompt: str
     max_prompt_length: int
@@ -66,6 +73,13 @@ def _roi(value: list[float]) -> Box | None:
         raise ValueError(str(err)) from None
 
 
+def _scale_16bit(text: str) -> tuple[int, int] | None:
+    try:
+        return parse_scale_16bit(text)
+    except ValueError as err:
+        raise ValueError(f"parameter scale_16bit: {err}") from None
+
+
 def settings_from_values(values: dict[str, Any]) -> NodeSettings:
     """Validate a complete set of parameter values; a ValueError names the parameter and the value."""
     checked = {name: opt.check(values[name], f"parameter {name}") for name, opt in PARAMETERS.items()}
@@ -81,4 +95,5 @@ def settings_from_values(values: dict[str, Any]) -> NodeSettings:
             raise ValueError(f"parameter initial_prompt: {err}") from None
     own = {opt.name: checked[opt.name] for opt in _NODE_OPTIONS}
     return NodeSettings(**{**own, "tracker": tracker, "initial_roi": _roi(own["initial_roi"]),
+                           "scale_16bit": _scale_16bit(own["scale_16bit"]),
                            "initial_prompt": prompt})

@@ -45,9 +45,13 @@ class TrackingPipeline:
     """Tracker plus message conversion. Not thread-safe: one caller (the node's worker, or the replay loop)."""
 
     def __init__(self, tracker_config: TrackerConfig, initial_box: Box | None = None, prompt: str = "",
-                 max_prompt_chars: int = DEFAULT_MAX_PROMPT_CHARS, tracker: Tracker | None = None) -> None:
+                 max_prompt_chars: int = DEFAULT_MAX_PROMPT_CHARS, tracker: Tracker | None = None,
+                 scale_16bit: tuple[int, int] | None = None) -> None:
         self.tracker = tracker if tracker is not None else Tracker(tracker_config)
         self.max_prompt_chars = max_prompt_chars
+        self.scale_16bit = scale_16bit
+        """How 16-bit images become 8-bit: a fixed range of counts, or None for each frame's own
+        (`msg_adapters.parse_scale_16bit`)."""
         self._pending_box: Box | None = None if initial_box is None else check_box(initial_box, "initial ROI")
         self._serial = 0
         if prompt:
@@ -108,7 +112,7 @@ class TrackingPipeline:
         Raises msg_adapters.ImageFormatError for an image that cannot be decoded.
         """
         t0 = time.perf_counter()
-        frame = frame_of(image_msg)
+        frame = frame_of(image_msg, self.scale_16bit)
         t1 = time.perf_counter()
         result, started = self._track(frame, want_enhanced)
         t2 = time.perf_counter()
