@@ -11,11 +11,11 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
+from builtin_interfaces.msg import Time
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
-from .header import make_header
 from .image import ImageFormatError
 
 _ENCAPSULATION = {b"\x00\x01": "<", b"\x00\x00": ">"}  # plain CDR, little / big endian (XCDR1)
@@ -81,7 +81,8 @@ class _Reader:
         frame_id = self.string("header.frame_id")
         if sec < 0:
             raise ImageFormatError(self.what, "header.stamp.sec", sec, "negative stamp")
-        return make_header(sec * 1_000_000_000 + nanosec, frame_id)
+        # As sent, not normalised: outputs carry the image's header, and a nanosec >= 1e9 is the sender's to mend.
+        return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
 
 def image_from_cdr(raw: bytes) -> ImageView | Image:

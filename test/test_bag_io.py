@@ -142,6 +142,66 @@ def test_convert_synthetic_and_video(tmp_path, capsys):
     assert "--roi" in capsys.readouterr().err
 
 
+def _sequence_folder(path: Path, frames: int, rows: list[str]) -> Path:
+    import cv2
+
+    (path / "img").mkdir(parents=True)
+    for i in range(frames):
+        cv2.imwrite(str(path / "img" / f"{i + 1:04d}.jpg"), np.full((48, 64, 3), 20 * i, np.uint8))
+    (path / "groundtruth_rect.txt").write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_a_failed_conversion_leaves_no_bag_and_says_so(tmp_path, capsys):
+    folder = _sequence_folder(tmp_path / "seq", 4, ["5,6,20,10"] * 4)
+    (folder / "img" / "0003.jpg").write_bytes(b"not a jpeg")
+    assert convert_main([str(folder), "-o", str(tmp_path / "bag")]) == 1
+    err = capsys.readouterr().err
+    assert "cannot read frame 2" in err and "(no bag written)" in err
+    assert not (tmp_path / "bag").exists(), "a bag of the first frames would look complete"
+    nan_first = _sequence_folder(tmp_path / "nan", 2, ["nan,nan,nan,nan", "5,6,20,10"])
+    assert convert_main([str(nan_first), "-o", str(tmp_path / "n")]) == 1
+    err = capsys.readouterr().err
+    assert "the first ground-truth box (nan, nan, nan, nan) is not a visible target" in err and "--roi" in err
+    assert not (tmp_path / "n").exists()
+
+
+def test_convert_refuses_options_it_would_ignore_and_meaningless_numbers(tmp_path, capsys):
+    synth = ["synth", "--frames", "3", "--width", "96", "--height", "64"]
+    assert convert_main([*synth, "--max-frames", "2", "--roi", "1,1,5,5", "-o", str(tmp_path / "s")]) == 1
+    assert "--roi, --max-frames: not used with a synth source" in capsys.readouterr().err
+    folder = _sequence_folder(tmp_path / "seq", 2, ["5,6,20,10"] * 2)
+    assert convert_main([str(folder), "--groundtruth", str(folder / "groundtruth_rect.txt"), "-o",
+                         str(tmp_path / "f")]) == 1
+    assert "--groundtruth: not used with a folder source" in capsys.readouterr().err
+    for option, value in (("--fps", "0"), ("--fps", "inf"), ("--max-frames", "0"), ("--max-frames", "-2")):
+        with pytest.raises(SystemExit):
+            convert_main([str(folder), option, value, "-o", str(tmp_path / "x")])
+        assert f"argument {option}:" in capsys.readouterr().err
+    assert not any((tmp_path / name).exists() for name in ("s", "f", "x"))
+
+
+def test_a_video_needs_one_ground_truth_row_per_frame(tmp_path, capsys):
+    import cv2
+
+    video = tmp_path / "v.avi"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for i in range(6):
+        out.write(np.full((48, 64, 3), 30 * i, np.uint8))
+    out.release()
+    short, long = tmp_path / "short.txt", tmp_path / "long.txt"
+    short.write_text("5,6,20,10\n" * 4)
+    long.write_text("5,6,20,10\n" * 8)
+    assert convert_main([str(video), "--groundtruth", str(short), "-o", str(tmp_path / "a")]) == 1
+    assert f"has more frames than the 4 rows of {short}" in capsys.readouterr().err
+    assert convert_main([str(video), "--groundtruth", str(long), "-o", str(tmp_path / "b")]) == 1
+    assert f"has 6 frames but {long} has 8 rows" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert convert_main([str(video), "--groundtruth", str(long), "--max-frames", "3", "-o", str(tmp_path / "c")]) == 0
+    with BagReader(tmp_path / "c") as r:
+        assert r.counts[T.IMAGE] == 3 and r.counts[T.GROUNDTRUTH] == 3
+
+
 def test_convert_darkens_a_real_sequence(shared_data, tmp_path):
     folder = shared_data / "tracking" / "otb_Crossing"
     if not folder.is_dir():

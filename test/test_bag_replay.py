@@ -18,7 +18,7 @@ from mambatrack_ros.bag.tracking_bag import write_tracking_bag
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, generate_sequence
 from mambatrack_ros.tracking.tracker import TrackerConfig
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_image, stamp_ns
-from msg_adapters.detections import detections_to_tracks
+from msg_adapters.detections import detections_to_tracks, make_detection
 
 FLIGHT = generate_sequence(NightFlightConfig(width=192, height=112, num_frames=4, occlusion=False), seed=4)
 
@@ -186,3 +186,45 @@ def test_replay_options_reach_the_tracker():
     config = tracker_config_from(args)
     assert (config.redetect_windows, config.redetect_threshold, config.redetect_confirm_frames) == (3, 0.6, 2)
     assert tracker_config_from(build_parser().parse_args(["bag"])).redetect_windows == TrackerConfig().redetect_windows
+
+
+def test_ground_truth_is_the_start_when_the_roi_topic_is_empty_and_stamps_must_match(config, tmp_path, capsys,
+                                                                                     caplog):
+    frames, boxes = FLIGHT.frames[:3], FLIGHT.boxes[:3]
+    with BagWriter(tmp_path / "empty_roi") as w:  # /init_roi declared, never written (a record cut short)
+        w.add_topic(T.ROI, T.ROI_TYPE)
+        for i, (frame, box) in enumerate(zip(frames, boxes)):
+            header = make_header(1_000_000_000 * (i + 1), "camera")
+            w.write(T.IMAGE, stamp_ns(header), rgb_to_image(frame, header))
+            w.write(T.GROUNDTRUTH, stamp_ns(header), make_detection(header, tuple(box), 1.0, "t", "gt"))
+    with caplog.at_level("WARNING"):
+        summary = replay(tmp_path / "empty_roi", None, config, progress=False)
+    assert summary.starts == 1 and summary.matched_groundtruth == 3 and summary.scores.num_frames == 3
+    assert "ROI topic /init_roi has no messages" in caplog.text
+
+    with BagWriter(tmp_path / "off") as w:  # ground truth 1 ms off its images: matched to none
+        for i, (frame, box) in enumerate(zip(frames, boxes)):
+            header = make_header(1_000_000_000 * (i + 1), "camera")
+            w.write(T.IMAGE, stamp_ns(header), rgb_to_image(frame, header))
+            late = make_header(stamp_ns(header) + 1_000_000, "camera")
+            w.write(T.GROUNDTRUTH, stamp_ns(late), make_detection(late, tuple(box), 1.0, "t", "gt"))
+    common = ["--no-output", "-q", "--checkpoint", config.checkpoint, "--device", "cpu", "--enhance-mode", "never"]
+    assert replay_main([str(tmp_path / "off"), *common]) == 1
+    assert "no ground-truth box carries an image's header stamp" in capsys.readouterr().err
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        assert replay_main([str(tmp_path / "off"), "--roi", "60,40,20,20", *common]) == 0
+    assert "ground-truth boxes on /groundtruth carry no image's header stamp" in caplog.text
+
+
+def test_command_line_mistakes_are_one_line_errors_before_the_replay(config, flight_bag, tmp_path, capsys):
+    common = ["--no-output", "-q", "--device", "cpu"]
+    assert replay_main([str(flight_bag), "--checkpoint", str(tmp_path / "nope.pt"), *common]) == 1
+    assert "nope.pt: file not found" in capsys.readouterr().err
+    assert replay_main([str(flight_bag), "--checkpoint", config.checkpoint, "--summary-json",
+                        str(tmp_path / "no_dir" / "s.json"), *common]) == 1
+    assert f"no folder {tmp_path / 'no_dir'} to write it in" in capsys.readouterr().err
+    for option, value in (("--max-frames", "0"), ("--scale-16bit", "9000,7000")):
+        with pytest.raises(SystemExit):
+            replay_main([str(flight_bag), option, value])
+        assert f"argument {option}:" in capsys.readouterr().err

@@ -164,6 +164,9 @@ def test_cli_errors_are_one_line(dataset: Path, tmp_path: Path, capsys: pytest.C
     assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--sequences", "zz", "--out",
                      str(tmp_path)]) == 2
     assert "unknown ['zz']" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse's own exit, with the spec parser's words rather than its own
+        cli.main(["--dataset", str(dataset), "--tracker", "mambatrack:tiny,enhance=sometimes"])
+    assert "enhance must be one of auto, always, never, got 'sometimes'" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not NANO_DIR.is_dir(), reason="NanoTrack ONNX files not in ../shared/data")

@@ -81,3 +81,13 @@ def test_truncated_cdr_names_the_field(keep, field):
     with pytest.raises(ImageFormatError) as err:
         image_from_cdr(raw[keep])
     assert err.value.field == field
+
+
+@pytest.mark.parametrize("sec,nanosec", [(100, 1_500_000_000), (2**31 - 1, 2**32 - 1)])
+def test_a_view_keeps_the_stamp_as_sent(sec, nanosec):
+    """Outputs carry the image's header, so a downstream match on it needs the fields unchanged, even where
+    the sender broke the nanosec < 1e9 convention (the sum is out of range for a normalised stamp here)."""
+    msg = array_to_image(np.zeros((2, 2, 3), np.uint8), "rgb8")
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    view = image_from_cdr(serialize_message(msg))
+    assert (view.header.stamp.sec, view.header.stamp.nanosec) == (sec, nanosec)

@@ -1,8 +1,8 @@
 """``mambatrack_lifecycle_node`` driven by a manager in this process over the standard lifecycle services.
 
-The walk: unconfigured -> (a bad checkpoint, CUDA asked for without CUDA: configure fails, the node stays
-unconfigured and alive) -> inactive -> active -> inactive -> unconfigured -> finalized, with detections
-only while active, and a clean exit after shutdown.
+The walk: unconfigured -> (activate before configure is refused; a bad checkpoint, CUDA asked for without
+CUDA: configure fails, the node stays unconfigured and alive) -> inactive -> active -> inactive -> unconfigured
+-> finalized, with detections only while active, and a clean exit after shutdown.
 """
 from __future__ import annotations
 
@@ -77,13 +77,18 @@ def _frames(camera, detections, seconds: float) -> tuple[set[int], list[Detectio
 def test_lifecycle_walk_with_detections_only_while_active(tmp_path):
     proc = NodeProcess([str(ENTRY_POINT), "--ros-args", "-p", "checkpoint:=/nonexistent/model.pt",
                         "-p", "device:=cpu", "-p", "score_threshold:=0.0", "-p", "image_reliability:=reliable",
-                        "-p", "enhance_mode:=never"], tmp_path / "node.log")
+                        "-p", "enhance_mode:=never", "-p", "score_treshold:=0.9"], tmp_path / "node.log")
     with proc, RosClient("lifecycle_manager") as client:
         manager = Manager(client)
         camera = client.publisher(Image, "image", RELIABLE)
         roi = client.publisher(RegionOfInterest, "init_roi", RELIABLE)
         detections = client.collect(Detection2DArray, "detections", RELIABLE, maxlen=2000)
         assert manager.first_state() == State.PRIMARY_STATE_UNCONFIGURED
+        proc.wait_for_log(r"parameter 'score_treshold' is not one of this node's, so it is ignored; did you mean "
+                          r"'score_threshold'\?", 10)
+        assert not manager.change(Transition.TRANSITION_ACTIVATE), "activate before configure is refused"
+        proc.wait_for_log(r"lifecycle transition id 3 refused in state unconfigured", 10)
+        assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED and proc.running
 
         assert not manager.change(Transition.TRANSITION_CONFIGURE)  # the checkpoint does not exist
         proc.wait_for_log(r"configure failed, still unconfigured: .*/nonexistent/model.pt", 10)
@@ -114,7 +119,9 @@ def test_lifecycle_walk_with_detections_only_while_active(tmp_path):
         _, got = _frames(camera, detections, 1.5)
         assert not got, "inactive: no frame processed or published"
 
+        mark = proc.mark()
         assert manager.change(Transition.TRANSITION_ACTIVATE)  # the model was kept: activation is quick
+        proc.wait_for_log(r"mambatrack ready: .*track 1 goes on", 10, start=mark)
         client.wait_for_subscribers(camera)
         _, got = _frames(camera, detections, 1.5)
         assert got, "active again: frames are processed"

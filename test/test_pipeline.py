@@ -140,3 +140,19 @@ def test_debug_image_shows_the_windows_searched_while_redetecting(checkpoint):
     assert drawn.sum() > 50 and not (drawn & ~outlines).any(), "the window outlines, and only there"
     plain = image_to_rgb(outputs[0].debug)
     assert not (plain == _WINDOW_COLOUR).all(axis=2).any(), "no windows while tracking"
+
+
+def test_an_image_size_change_ends_the_track_with_a_warning(checkpoint, caplog):
+    """The box is in the old image's pixels: going on would report boxes in the wrong place as tracked."""
+    pipe = TrackingPipeline(TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never"))
+    pipe.on_roi((60.0, 100.0, 40.0, 40.0))
+    assert pipe.process(rgb_to_image(scene(0), make_header(1, "cam"))).started
+    half = np.ascontiguousarray(scene(1)[::2, ::2])
+    with caplog.at_level("WARNING"):
+        out = pipe.process(rgb_to_image(half, make_header(2, "cam")))
+    assert out.result is None and out.detections.detections == [] and pipe.state is TrackState.IDLE
+    assert "image size changed from 320x240 to 160x120 during track 1: the track ends" in caplog.text
+    pipe.on_roi((30.0, 50.0, 20.0, 20.0))  # a new ROI starts a new track on the new size
+    out = pipe.process(rgb_to_image(half, make_header(3, "cam")))
+    assert out.started and out.track_id == "2"
+    assert pipe.process(rgb_to_image(half, make_header(4, "cam"))).result is not None

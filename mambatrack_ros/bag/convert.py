@@ -21,7 +21,8 @@ import numpy as np
 
 from mambatrack_ros.bag.io import BagError
 from mambatrack_ros.bag.replay import parse_box
-from mambatrack_ros.bag.tracking_bag import write_tracking_bag
+from mambatrack_ros.bag.tracking_bag import valid_box, write_tracking_bag
+from mambatrack_ros.cli_args import positive_float, positive_int
 from mambatrack_ros.datasets.darken import SequenceDarkener
 from mambatrack_ros.datasets.sequences import LayoutError, load_sequence, read_boxes
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
@@ -63,6 +64,8 @@ def convert_folder(folder: Path, output: Path, *, fps: float = 30.0, prompt: str
         seq = load_sequence(folder)
     except LayoutError as err:
         raise BagError(f"sequence folder {folder}: {err}") from None
+    if roi is None:
+        _check_first_box(seq.gt[0], f"sequence folder {folder}")
     n = len(seq) if max_frames is None else min(max_frames, len(seq))
     darkener = None if darken_seed is None else SequenceDarkener(darken_seed)
 
@@ -84,12 +87,36 @@ def convert_video(video: Path, output: Path, *, fps: float | None = None, prompt
     gt = read_boxes(groundtruth) if groundtruth is not None else None
     if roi is None and gt is None:
         raise BagError(f"video {video}: give the first-frame box with --roi x,y,w,h or --groundtruth FILE")
+    if roi is None:
+        _check_first_box(gt[0], f"{groundtruth}, line 1")
     darkener = None if darken_seed is None else SequenceDarkener(darken_seed)
     frames = video_frames(video, max_frames)
+    if gt is not None:
+        frames = _one_row_each(frames, gt, f"video {video}", groundtruth, cut=max_frames is not None)
     if darkener is not None:
         frames = (darkener(f, i) for i, f in enumerate(frames))
     return write_tracking_bag(output, frames, fps or video_fps(video), prompt=prompt, init_box=roi,
                               groundtruth=gt, storage=storage, compressed=compressed)
+
+
+def _check_first_box(row: np.ndarray, where: str) -> None:
+    if not valid_box(row):
+        raise BagError(f"{where}: the first ground-truth box {tuple(float(v) for v in row)} is not a visible target, "
+                       "and a track starts from it; give the first-frame box with --roi x,y,w,h")
+
+
+def _one_row_each(frames: Iterator[np.ndarray], gt: np.ndarray, what: str, path: Path,
+                  cut: bool) -> Iterator[np.ndarray]:
+    """The frames, checked to have one ground-truth row each, as a sequence folder's are: a file for another
+    video, or one missing rows, would score the wrong boxes. With ``cut`` (--max-frames) the file may be longer.
+    """
+    count = 0
+    for count, frame in enumerate(frames, 1):
+        if count > len(gt):
+            raise BagError(f"{what} has more frames than the {len(gt)} rows of {path}")
+        yield frame
+    if count < len(gt) and not cut:
+        raise BagError(f"{what} has {count} frames but {path} has {len(gt)} rows")
 
 
 def convert_synthetic(output: Path, config: NightFlightConfig, seed: int, *, prompt: str | None = None,
@@ -112,8 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt", help="language prompt (default: the sequence's language.txt, or the "
                                     "synthetic target's description)")
     p.add_argument("--roi", type=parse_box, help="first-frame box x,y,w,h (default: first ground-truth row)")
-    p.add_argument("--fps", type=float, help="frame rate of the bag (default: the video's, else 30)")
-    p.add_argument("--max-frames", type=int, help="convert at most this many frames")
+    p.add_argument("--fps", type=positive_float, help="frame rate of the bag (default: the video's, else 30)")
+    p.add_argument("--max-frames", type=positive_int, help="convert at most this many frames (not with synth)")
     p.add_argument("--groundtruth", type=Path, help="video only: per-frame x,y,w,h file")
     p.add_argument("--darken", type=int, metavar="SEED", help="render a daylight sequence as night (seeded)")
     s = p.add_argument_group("synth")
@@ -127,10 +154,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_NOT_FOR = {"synth": ("roi", "max_frames", "groundtruth", "darken"), "folder": ("groundtruth",)}
+"""Options a source kind has no use for: given there, they are an error rather than silently ignored."""
+
+
+def _refuse_unused(args: argparse.Namespace, kind: str) -> None:
+    unused = [name for name in _NOT_FOR.get(kind, ()) if getattr(args, name) is not None]
+    if unused:
+        flags = ", ".join("--" + name.replace("_", "-") for name in unused)
+        raise BagError(f"{flags}: not used with a {kind} source")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     common = {"storage": args.storage, "compressed": args.compressed}
     try:
+        _refuse_unused(args, "synth" if args.source == "synth" else "folder" if Path(args.source).is_dir() else "video")
         if args.source == "synth":
             config = NightFlightConfig(width=args.width, height=args.height, num_frames=args.frames,
                                        fps=args.fps or NightFlightConfig.fps, target=args.target,
@@ -148,7 +187,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 raise BagError(f"{source}: no such folder or video file (or use 'synth')")
     except (BagError, ValueError, OSError) as err:
-        print(f"mambatrack-convert: error: {err}", file=sys.stderr)
+        print(f"mambatrack-convert: error: {err}" + ("" if args.output.exists() else " (no bag written)"),
+              file=sys.stderr)
         return 1
     print(f"wrote {n} frames to {args.output}")
     return 0

@@ -27,6 +27,7 @@ import numpy as np
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, BagThread
 from mambatrack_ros.bag.progress import Progress
+from mambatrack_ros.cli_args import argument_type, positive_int
 from mambatrack_ros.evaluation.metrics import OPEScores, score
 from mambatrack_ros.pipeline import InputError, TrackingPipeline
 from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads
@@ -71,6 +72,8 @@ class ReplaySummary:
     enhanced: int = 0
     rejected: int = 0
     duplicate_stamps: int = 0
+    matched_groundtruth: int = 0
+    """Ground-truth boxes stamped as a processed image: the ones scored."""
     seconds: float = 0.0
     frame_ms: list[float] = field(default_factory=list, repr=False)
     boxes: dict[int, Box | None] = field(default_factory=dict, repr=False)
@@ -108,6 +111,9 @@ class ReplaySummary:
         """Why this replay did not track anything, or None: a replay that tracked nothing must not pass."""
         if not self.frames:
             return f"no image of {self.image_topic} could be decoded ({self.rejected} rejected)"
+        if not self.starts and self.groundtruth and not self.matched_groundtruth:
+            return (f"nothing was tracked in {self.frames} frames: no start box, since the bag has no ROI and no "
+                    f"ground-truth box carries an image's header stamp; give one with --roi x,y,w,h")
         if not self.starts:
             return (f"nothing was tracked in {self.frames} frames: the start box never fit an image "
                     "(see the warning above); give one inside the image with --roi x,y,w,h")
@@ -182,6 +188,9 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
                            f"{reader.describe()}")
         p_topic = None if prompt is not None else _optional_topic(reader, prompt_topic, T.PROMPT, T.STRING_TYPE)
         r_topic = None if roi is not None else _optional_topic(reader, roi_topic, T.ROI, T.ROI_TYPE)
+        if r_topic is not None and reader.counts[r_topic] == 0:  # declared, never written (a record cut short)
+            log.warning("ROI topic %s has no messages: the start box comes from the ground truth or --roi", r_topic)
+            r_topic = None
         g_topic = _optional_topic(reader, groundtruth_topic, T.GROUNDTRUTH, T.DETECTION_TYPE)
         if roi is None and r_topic is None and g_topic is None:
             raise BagError(f"bag {reader.path} has no initial box: no {T.ROI} (RegionOfInterest) and no "
@@ -242,6 +251,12 @@ def replay(bag: str | Path, output: str | Path | None, tracker_config: TrackerCo
             if writer is not None:
                 writer.close()
         summary.seconds = time.perf_counter() - t_start
+    summary.matched_groundtruth = len(summary.groundtruth.keys() & summary.boxes.keys())
+    last = max(summary.boxes, default=0)  # ground truth past the last image (--max-frames) is not a mismatch
+    unmatched = sum(stamp <= last for stamp in summary.groundtruth) - summary.matched_groundtruth
+    if unmatched:
+        log.warning("%d ground-truth boxes on %s carry no image's header stamp (ground truth is matched to images "
+                    "by stamp), so they are not scored; %d are", unmatched, g_topic, summary.matched_groundtruth)
     summary.scores = score(summary.boxes, summary.groundtruth)
     return summary
 
@@ -275,19 +290,19 @@ def _timed(messages: Iterable[BagMessage], stages: dict[str, float]) -> Iterator
 
 def _image_view(msg: BagMessage, summary: ReplaySummary) -> object | None:
     """A zero-copy view of a bag image (the node reads its frames the same way); None, counted and
-    warned about, when its bytes are truncated.
+    warned about, when its bytes are truncated or its stamp cannot be one.
     """
     t0 = time.perf_counter()
     try:
         view = (image_from_cdr if msg.msgtype == T.IMAGE_TYPE else compressed_from_cdr)(msg.raw)
-    except ImageFormatError as err:
+    except MessageFieldError as err:  # ImageFormatError, or a header stamp out of range
         _reject(summary, f"image recorded at {msg.stamp_ns} ns", err)
         return None
     summary.stage_ms["decode"] += (time.perf_counter() - t0) * 1e3
     return view
 
 
-def _reject(summary: ReplaySummary, what: str, err: ImageFormatError) -> None:
+def _reject(summary: ReplaySummary, what: str, err: MessageFieldError) -> None:
     summary.rejected += 1
     log.warning("%s ignored: %s", what, err)
 
@@ -354,13 +369,6 @@ def parse_box(text: str) -> Box:
         raise argparse.ArgumentTypeError(f"expected four numbers x,y,w,h, got {text!r}") from None
 
 
-def _scale_16bit(text: str) -> tuple[int, int] | None:
-    try:
-        return parse_scale_16bit(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
 def default_output(bag: Path) -> Path:
     stem = bag.stem if bag.is_file() else bag.name
     return bag.parent / f"{stem}_replay"
@@ -384,10 +392,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--debug-image", action="store_true", help=f"also write the annotated frames ({T.DEBUG})")
     p.add_argument("--no-images", action="store_true", help="leave the input images out of the output bag "
                    "(the other input topics and the outputs stay; much less to write for large frames)")
-    p.add_argument("--scale-16bit", type=_scale_16bit, default="auto", help="how 16-bit images (mono16, rgb16, "
-                   "16-bit PNG; thermal cameras) become 8-bit: auto (each frame between its 1st and 99th percentile), "
-                   "full (0-65535) or LO,HI (a fixed range of counts)")
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--scale-16bit", type=argument_type(parse_scale_16bit, "scale_16bit"), default="auto",
+                   help="how 16-bit images (mono16, rgb16, 16-bit PNG; thermal cameras) become 8-bit: auto (each "
+                   "frame between its 1st and 99th percentile), full (0-65535) or LO,HI (a fixed range of counts)")
+    p.add_argument("--max-frames", type=positive_int, help="stop after this many frames")
     p.add_argument("--summary-json", type=Path, help="also write the summary as JSON here")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     tracker = p.add_argument_group("tracker")
@@ -396,11 +404,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_writable(path: Path | None) -> None:
+    """Before the replay, not after it: a summary path that cannot be written would waste the whole run."""
+    if path is not None and (path.is_dir() or not path.parent.is_dir()):
+        raise ValueError(f"--summary-json {path}: " + ("is a folder" if path.is_dir() else
+                                                       f"no folder {path.parent} to write it in"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     output = None if args.no_output else (args.output or default_output(args.bag))
     try:
+        _check_writable(args.summary_json)
         apply_threads(args.threads)
         summary = replay(args.bag, output, tracker_config_from(args), image_topic=args.image_topic,
                          prompt_topic=args.prompt_topic, prompt=args.prompt, roi_topic=args.roi_topic,
@@ -408,7 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                          want_debug=args.debug_image, storage=args.storage, max_frames=args.max_frames,
                          copy_images=not args.no_images, scale_16bit=args.scale_16bit,
                          progress=not args.quiet)
-    except (BagError, ValueError, OSError) as err:
+    except (BagError, ValueError, OSError, RuntimeError) as err:  # RuntimeError: a bad checkpoint, CUDA absent
         print(f"mambatrack-replay: error: {err}", file=sys.stderr)
         return 1
     print(summary.text())

@@ -6,6 +6,8 @@ a replay delivers them first), images at the frame rate, and ground truth with i
 """
 from __future__ import annotations
 
+import math
+import shutil
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -40,26 +42,31 @@ def write_tracking_bag(path: str | Path, frames: Iterable[np.ndarray], fps: floa
     ``init_box`` defaults to the first ground-truth row; ``groundtruth`` is [N, 4] xywh (rows that are not
     a visible target are left out). With ``compressed``, images are JPEG on /camera/image/compressed.
     """
-    if not fps > 0:
-        raise ValueError(f"fps={fps!r}: must be positive")
+    if not (math.isfinite(fps) and fps > 0):
+        raise ValueError(f"fps={fps!r}: must be a finite number > 0")
     gt = None if groundtruth is None else np.asarray(groundtruth, np.float64)
     if init_box is None and gt is not None and len(gt) and valid_box(gt[0]):
         init_box = tuple(float(v) for v in gt[0])
     count = 0
-    with BagWriter(path, storage) as bag:
-        if prompt:
-            bag.write(T.PROMPT, start_ns - 2_000_000, make_string(prompt))
-        if init_box is not None:
-            bag.write(T.ROI, start_ns - 1_000_000, box_to_roi(init_box))
-        for i, frame in enumerate(frames):
-            stamp = frame_stamp(i, fps, start_ns)
-            header = make_header(stamp, frame_id)
-            if compressed:
-                bag.write(T.COMPRESSED, stamp, rgb_to_compressed(frame, header, quality=jpeg_quality))
-            else:
-                bag.write(T.IMAGE, stamp, rgb_to_image(frame, header))
-            if gt is not None and i < len(gt) and valid_box(gt[i]):
-                bag.write(T.GROUNDTRUTH, stamp, make_detection(header, tuple(gt[i]), 1.0, prompt or "target",
-                                                               T.GROUNDTRUTH_ID))
-            count += 1
+    writer = BagWriter(path, storage)  # refuses a path that exists, so what the except below removes is ours
+    try:
+        with writer as bag:
+            if prompt:
+                bag.write(T.PROMPT, start_ns - 2_000_000, make_string(prompt))
+            if init_box is not None:
+                bag.write(T.ROI, start_ns - 1_000_000, box_to_roi(init_box))
+            for i, frame in enumerate(frames):
+                stamp = frame_stamp(i, fps, start_ns)
+                header = make_header(stamp, frame_id)
+                if compressed:
+                    bag.write(T.COMPRESSED, stamp, rgb_to_compressed(frame, header, quality=jpeg_quality))
+                else:
+                    bag.write(T.IMAGE, stamp, rgb_to_image(frame, header))
+                if gt is not None and i < len(gt) and valid_box(gt[i]):
+                    bag.write(T.GROUNDTRUTH, stamp, make_detection(header, tuple(gt[i]), 1.0, prompt or "target",
+                                                                   T.GROUNDTRUTH_ID))
+                count += 1
+    except BaseException:  # a frame that cannot be read, Ctrl-C: a bag of the first frames would look complete
+        shutil.rmtree(writer.path, ignore_errors=True)
+        raise
     return count

@@ -19,6 +19,7 @@ import logging
 import sys
 from pathlib import Path
 
+from mambatrack_ros.cli_args import argument_type
 from mambatrack_ros.datasets.sequences import Sequence, load_dataset
 from mambatrack_ros.evaluation.report import (
     TrackerEvaluation,
@@ -40,7 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True, type=Path, help="benchmark root (layout detected) or one sequence")
     p.add_argument("--dataset-name", default="", help="name for tables and the attribute scheme "
                    "(UAVDark135, UAVDark70, DarkTrack2021, NAT2021, NAT2021-L); default: the folder's name")
-    p.add_argument("--tracker", action="append", required=True, type=parse_tracker_spec, metavar="SPEC",
+    p.add_argument("--tracker", action="append", required=True, metavar="SPEC",
+                   type=argument_type(parse_tracker_spec, "tracker spec"),
                    help="mambatrack[:CKPT][,OPTION=VALUE..][,language=on|off][,name=..] (OPTION: a tracker option, "
                         "e.g. enhance=never, device=cpu, score_threshold=0.2) | nano[:DIR] | nano3[:DIR] | mil | "
                         "csrt | kcf | results:DIR[,name=..]  (repeat for several)")

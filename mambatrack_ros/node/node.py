@@ -8,13 +8,16 @@ Prompts, ROIs and resets go through the same mailbox, so the worker applies them
 from __future__ import annotations
 
 import array
+import difflib
 import threading
 import time
 import traceback
 from typing import Any
 
 from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.srv import ChangeState
 from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.clock import Clock, ClockType, JumpThreshold, TimeJump
 from rclpy.duration import Duration
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -41,10 +44,12 @@ from mambatrack_ros.node.stats import NodeStats
 from mambatrack_ros.pipeline import InputError, TrackingPipeline, check_box, check_prompt
 from mambatrack_ros.runtime_threads import apply_threads
 from mambatrack_ros.tracking.tracker import TrackState
-from msg_adapters import ImageFormatError, MessageFieldError, answer, requested_flag, roi_to_box, string_text
+from msg_adapters import MessageFieldError, answer, requested_flag, roi_to_box, string_text
 from msg_adapters.cdr import compressed_from_cdr, image_from_cdr
 from msg_adapters.diagnostics import make_diagnostics
 
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+"""Parameters rclpy declares on every node itself."""
 ERROR_HOLD_S = 5.0  # a worker error keeps /diagnostics at ERROR this long, so a monitor cannot miss it
 
 
@@ -118,6 +123,40 @@ class MambaTrackNode(LifecycleNode):
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-1), on_clock_change=False),
             post_callback=self._on_clock_jump)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._warn_unknown_overrides()
+        if managed:
+            self._refuse_unregistered_transitions()
+
+    def _warn_unknown_overrides(self) -> None:
+        """A ``-p name:=value`` or params-file entry that names no declared parameter is dropped by rclpy without
+        a word, so a misspelt ``score_treshold`` would leave the default in force unseen.
+        """
+        for name in sorted(set(self._parameter_overrides) - set(PARAMETERS)):
+            if name in ROS_OWN_PARAMETERS or name.startswith("qos_overrides."):
+                continue
+            close = difflib.get_close_matches(name, PARAMETERS, n=1)
+            self.get_logger().warning(f"parameter {name!r} is not one of this node's, so it is ignored"
+                                      + (f"; did you mean {close[0]!r}?" if close else ""))
+
+    def _refuse_unregistered_transitions(self) -> None:
+        """A transition the current state lacks gets success=False from rclpy when it is named by label, but an
+        exception when it comes by id, as lifecycle managers send it; that exception would end the executor's spin
+        and with it the process. Refused here as the label path refuses it.
+        """
+        service = self._service_change_state
+        change_state = service.callback
+
+        def guarded(request: ChangeState.Request, response: ChangeState.Response) -> ChangeState.Response:
+            try:
+                return change_state(request, response)
+            except RCLError as err:
+                state = self._state_machine.current_state[1]
+                self.get_logger().warning(f"lifecycle transition id {request.transition.id} refused in state "
+                                          f"{state}: {str(err).strip()}")
+                response.success = False
+                return response
+
+        service.callback = guarded
 
     # --- life cycle ---------------------------------------------------------------------------------------
 
@@ -168,8 +207,14 @@ class MambaTrackNode(LifecycleNode):
             f"mambatrack ready: checkpoint {s.tracker.checkpoint!r} on {self._pipeline.device}, "
             f"{self._threads} thread(s), enhance {s.tracker.enhance_mode}, image QoS {s.image_reliability} depth 1"
             f"{' (+ image/compressed)' if s.subscribe_compressed else ''}, "
-            f"{'waiting for init_roi' if s.initial_roi is None else f'initial ROI {s.initial_roi}'}")
+            f"{self._start_line(s)}")
         return TransitionCallbackReturn.SUCCESS
+
+    def _start_line(self, s: NodeSettings) -> str:
+        """What the worker will do first; after deactivate and activate, the track kept goes on."""
+        if self._pipeline.state is not TrackState.IDLE:
+            return f"track {self._pipeline.track_id} goes on"
+        return "waiting for init_roi" if s.initial_roi is None else f"initial ROI {s.initial_roi}"
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop the worker (it finishes the frame in hand) and close the topics; the model stays loaded."""
@@ -379,7 +424,7 @@ class MambaTrackNode(LifecycleNode):
         """Run one worker step; bad input is a warning, anything else an error on the log and diagnostics."""
         try:
             step(*args)
-        except ImageFormatError as err:
+        except MessageFieldError as err:  # ImageFormatError, or a header stamp out of range
             self._stats.rejected()
             self._warn(f"image ignored: {err}")
         except InputError as err:

@@ -25,6 +25,7 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
+from mambatrack_ros.cli_args import argument_type
 from mambatrack_ros.types import ENHANCE_MODES, RUNTIMES, EnhanceMode
 
 __all__ = ["OPTIONS", "Option", "TrackerConfig", "add_tracker_arguments", "option", "tracker_config_from"]
@@ -219,14 +220,7 @@ def tracker_config_from(args: argparse.Namespace) -> TrackerConfig:
 
 
 def _argument_type(opt: Option) -> Any:
-    def parse(text: str) -> Any:
-        try:
-            return opt.parse(text, "value")
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-
-    parse.__name__ = opt.type.__name__  # argparse names the type in its "invalid ... value" message
-    return parse
+    return argument_type(lambda text: opt.parse(text, "value"), opt.type.__name__)
 
 
 def _metavar(opt: Option) -> str | None:
