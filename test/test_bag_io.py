@@ -87,10 +87,22 @@ def test_corrupt_and_truncated_bags(tmp_path):
             list(r.messages())
 
     (tmp_path / "e").mkdir()
-    with pytest.raises(BagError, match="cannot open"):
+    with pytest.raises(BagError, match="no metadata.yaml, and no .mcap or .db3 file: not a rosbag2 bag"):
         BagReader(tmp_path / "e")
     with pytest.raises(BagError, match="no such file"):
         BagReader(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_bag_folder_without_its_metadata_reads_its_lone_storage_file(tmp_path, storage):
+    bag = _bag(tmp_path / "b", storage)
+    (bag / "metadata.yaml").unlink()
+    with BagReader(bag) as r:
+        assert r.counts[T.IMAGE] == 3 and r.path.parent == bag
+    data = next(p for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+    (bag / f"second{data.suffix}").write_bytes(data.read_bytes())
+    with pytest.raises(BagError, match=r"no metadata.yaml, and 2 storage files \(.*\): give the one to read"):
+        BagReader(bag)
 
 
 def test_writer_refuses_to_overwrite(tmp_path):

@@ -102,6 +102,17 @@ def type_name(msg_or_class: Any) -> str:
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
+def _lone_storage_file(folder: Path) -> Path:
+    """A bag folder copied without its metadata.yaml still holds its storage file, which opens on its own."""
+    files = sorted(p.name for p in folder.iterdir() if p.suffix in (".mcap", ".db3"))
+    if len(files) != 1:
+        raise BagError(f"bag {folder}: no metadata.yaml, and " + (
+            f"{len(files)} storage files ({', '.join(files)}): give the one to read" if files
+            else "no .mcap or .db3 file: not a rosbag2 bag"))
+    log.info("bag %s has no metadata.yaml: reading %s on its own", folder, files[0])
+    return folder / files[0]
+
+
 class BagReader:
     """A rosbag2 bag opened for reading: a bag folder (with metadata.yaml) or a single .mcap / .db3 file."""
 
@@ -109,6 +120,8 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise BagError(f"bag {self.path}: no such file or folder")
+        if self.path.is_dir() and not (self.path / "metadata.yaml").is_file():
+            self.path = _lone_storage_file(self.path)
         try:
             self._reader = Reader(self.path)
             self._reader.open()
