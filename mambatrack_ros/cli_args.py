@@ -36,12 +36,28 @@ def positive_int(text: str) -> int:
     return value
 
 
-def positive_float(text: str) -> float:
-    """A rate or a duration: finite and above 0 (``inf`` and ``nan`` parse as floats, and mean nothing here)."""
+def in_range(value: float, *, positive: bool) -> bool:
+    """Whether ``value`` is finite and > 0 (``positive``) or >= 0: an inf rate or duration overflows a later
+    conversion or waits forever, and nan passes no comparison, so either would fail far from its option.
+    """
+    return math.isfinite(value) and (value > 0 if positive else value >= 0)
+
+
+def _number(text: str, positive: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    if not in_range(value, positive=positive):
+        raise argparse.ArgumentTypeError(f"expected a finite number {'>' if positive else '>='} 0, got {text!r}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """A rate or a duration: finite and above 0."""
+    return _number(text, positive=True)
+
+
+def non_negative_float(text: str) -> float:
+    """A wait that may be none: finite and at least 0."""
+    return _number(text, positive=False)

@@ -84,10 +84,14 @@ def test_player_sends_the_roi_a_lead_ahead_of_the_first_image(tmp_path, lead_s):
     assert np.allclose(gaps[1:], 0.1, atol=0.05), "the frames keep their rate after the lead"
 
 
-def test_record_command_records_the_player(tmp_path):
+@pytest.mark.parametrize("sim_time", [False, True])
+def test_record_command_records_the_player(tmp_path, sim_time):
+    """On sim time the recorder subscribes from the first /clock on: the player, waiting for it, holds the
+    clock at the bag's start meanwhile; the record times are then bag times."""
     _bag(tmp_path / "in", frames=3)
     rec = NodeProcess(["-m", "mambatrack_ros.bag.record", T.IMAGE, T.PROMPT, "/clock", "-o",
-                       str(tmp_path / "rec"), "--storage", "sqlite3"], tmp_path / "rec.log")
+                       str(tmp_path / "rec"), "--storage", "sqlite3", *(["--use-sim-time"] if sim_time else [])],
+                      tmp_path / "rec.log")
     with rec:
         rec.wait_for_log(r"recording /camera/image /prompt /clock to", 60)
         # The player waits until the recorder has subscribed to each of its topics, then plays.
@@ -96,11 +100,15 @@ def test_record_command_records_the_player(tmp_path):
         with player:
             player.proc.wait(60)
         assert rec.stop() == 0, rec.log_text()
-    assert "recorded" in rec.log_text()
+    assert "recorded" in rec.log_text() and "no subscriber" not in player.log_text()
+    with BagReader(tmp_path / "in") as r:
+        bag_times = (r.start_ns, r.end_ns)
     with BagReader(tmp_path / "rec") as r:
         assert r.counts[T.IMAGE] == 3 and r.counts[T.PROMPT] == 1 and r.counts["/clock"] >= 3
         frames = [frame_of(r.decode(m)) for m in r.messages([T.IMAGE])]
+        on_bag_time = bag_times[0] <= r.start_ns and r.end_ns <= bag_times[1]
     assert all(np.array_equal(f, moving_square(i)) for i, f in enumerate(frames))
+    assert on_bag_time == sim_time
 
 
 def test_recorder_started_first_gets_the_latched_roi(tmp_path):

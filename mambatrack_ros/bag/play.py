@@ -5,6 +5,9 @@ Messages go out as their recorded CDR bytes (no decoding), paced by their record
 time. QoS: reliable, keep-last 10 (as ``ros2 bag play`` offers by default), ``--best-effort`` for the image
 topics; String and RegionOfInterest topics are offered transient-local (latched), so a node that asks for
 a latched prompt (our node does) matches, and one that subscribes late still gets the last prompt.
+
+Topics that cannot be played are left out with one warning each: a type with no Python class here, and a
+recorded /clock while the player publishes its own (the two would send ROS time back and forth).
 """
 from __future__ import annotations
 
@@ -23,17 +26,18 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagError, BagMessage, BagReader, message_class
+from mambatrack_ros.cli_args import in_range, non_negative_float, positive_float
 from mambatrack_ros.node.shm import segment_bytes
 from msg_adapters import make_clock
 
 log = logging.getLogger(__name__)
 
 LATCHED_TYPES = (T.STRING_TYPE, T.ROI_TYPE)
+CLOCK_TOPIC = "/clock"
 
 
 def publisher_qos(msgtype: str, best_effort_images: bool = False) -> QoSProfile:
@@ -68,27 +72,47 @@ class BagPlayer:
     def __init__(self, node: Node, reader: BagReader, *, rate: float = 1.0, topics: Sequence[str] | None = None,
                  remap: dict[str, str] | None = None, clock: bool = True, clock_hz: float = 40.0,
                  best_effort_images: bool = False, lead_s: float = 0.0) -> None:
-        if not rate > 0:
-            raise ValueError(f"rate={rate!r}: must be > 0")
-        if not lead_s >= 0:
-            raise ValueError(f"lead_s={lead_s!r}: must be >= 0")
+        if not in_range(rate, positive=True):
+            raise ValueError(f"rate={rate!r}: must be a finite number > 0")
+        if not in_range(lead_s, positive=False):
+            raise ValueError(f"lead_s={lead_s!r}: must be a finite number >= 0")
         self.lead_s = float(lead_s)
-        if clock and not clock_hz > 0:
-            raise ValueError(f"clock_hz={clock_hz!r}: must be > 0")
+        if clock and not in_range(clock_hz, positive=True):
+            raise ValueError(f"clock_hz={clock_hz!r}: must be a finite number > 0")
         self.node, self.reader, self.rate = node, reader, float(rate)
         chosen = list(reader.topics) if topics is None else list(topics)
-        for topic in chosen:
-            reader.require(topic)
-        self.topics = chosen
         self.remap = dict(remap or {})
+        for topic in [*chosen, *self.remap]:
+            reader.require(topic)
+        classes = self._playable(chosen, clock)
+        self.topics = list(classes)
         self._stop = threading.Event()
         self._segment_bytes = segment_bytes()
         self._oversize_warned: set[str] = set()
         self._clock_period = 1.0 / clock_hz if clock else None
-        self._clock_pub = node.create_publisher(Clock, "/clock", 10) if clock else None
-        self._pubs = {t: node.create_publisher(message_class(reader.topics[t]), self.remap.get(t, t),
+        self._clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, 10) if clock else None
+        self._pubs = {t: node.create_publisher(cls, self.remap.get(t, t),
                                                publisher_qos(reader.topics[t], best_effort_images))
-                      for t in chosen}
+                      for t, cls in classes.items()}
+
+    def _playable(self, chosen: Sequence[str], clock: bool) -> dict[str, type]:
+        """The rclpy class of each chosen topic that can be played, warning once for each left out; BagError
+        when none of them has a message (a --loop over nothing would spin forever).
+        """
+        classes = {}
+        for topic in dict.fromkeys(chosen):
+            if clock and self.remap.get(topic, topic) == CLOCK_TOPIC:
+                log.warning("%s not played: the player publishes its own /clock, and the recorded one between its "
+                            "ticks would send ROS time back and forth (--no-clock plays the recorded one)", topic)
+                continue
+            try:
+                classes[topic] = message_class(self.reader.topics[topic])
+            except BagError as err:
+                log.warning("%s not played: %s", topic, err)
+        if not any(self.reader.counts[t] for t in classes):
+            raise BagError(f"bag {self.reader.path}: nothing to play, no messages on a playable topic of "
+                           f"{', '.join(chosen)}; it has: {self.reader.describe()}")
+        return classes
 
     def stop(self) -> None:
         self._stop.set()
@@ -112,6 +136,7 @@ class BagPlayer:
             missing = [t for t in wanted if self._pubs[t].get_subscription_count() == 0]
             if not missing or time.monotonic() >= deadline or self._stop.is_set():
                 return missing
+            self._publish_clock(self.reader.start_ns)  # a recorder on sim time subscribes from the first /clock on
             time.sleep(0.05)
 
     def _check_size(self, msg: BagMessage) -> None:
@@ -164,38 +189,57 @@ class BagPlayer:
 def parse_remap(items: Sequence[str]) -> dict[str, str]:
     out = {}
     for item in items:
-        if ":=" not in item:
+        src, sep, dst = item.partition(":=")
+        if not (src and sep and dst):
             raise argparse.ArgumentTypeError(f"remap {item!r}: expected FROM:=TO")
-        src, dst = item.split(":=", 1)
         out[src] = dst
     return out
+
+
+def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(our arguments, the ``--ros-args ... [--]`` sections). Only the sections go to rclpy: rcl reads any
+    other FROM:=TO word as a (deprecated) remap of its own, and ``remove_ros_args`` drops it, which left
+    ``--remap /camera/image:=/cam`` without its value.
+    """
+    ours: list[str] = []
+    ros: list[str] = []
+    in_ros = False
+    for word in argv:
+        in_ros = in_ros or word == "--ros-args"
+        (ros if in_ros else ours).append(word)
+        in_ros = in_ros and word != "--"
+    return ours, ros
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mambatrack-play", description=__doc__.split("\n\n")[0])
     p.add_argument("bag", type=Path, help="rosbag2 folder, or a .mcap / .db3 file")
-    p.add_argument("-r", "--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    p.add_argument("-r", "--rate", type=positive_float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--topics", nargs="+", help="play only these topics (default: all)")
-    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish FROM under the name TO")
-    p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
-    p.add_argument("--clock-hz", type=float, default=40.0, help="/clock rate between messages (default 40)")
+    p.add_argument("--remap", nargs="+", action="extend", default=[], metavar="FROM:=TO",
+                   help="publish the bag's topic FROM under the name TO")
+    p.add_argument("--no-clock", action="store_true",
+                   help="do not publish /clock (a /clock recorded in the bag is then played)")
+    p.add_argument("--clock-hz", type=positive_float, default=40.0, help="/clock rate between messages (default 40)")
     p.add_argument("--best-effort", action="store_true", help="offer the image topics best effort")
-    p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="SECONDS",
-                   help="first wait up to this long until the --wait-topics have a subscriber")
+    p.add_argument("--wait-subscribers", type=non_negative_float, default=0.0, metavar="SECONDS",
+                   help="first wait up to this long until the --wait-topics have a subscriber (/clock holds at the "
+                        "bag's start meanwhile)")
     p.add_argument("--wait-topics", nargs="+", help="topics --wait-subscribers waits for (default: the image topics)")
-    p.add_argument("--lead", type=float, default=0.5, metavar="SECONDS",
+    p.add_argument("--lead", type=non_negative_float, default=0.5, metavar="SECONDS",
                    help="wait this long between a prompt / ROI that precedes the first image and that image "
                         "(default 0.5: the node must have the ROI before its frame)")
     p.add_argument("--loop", action="store_true",
                    help="play the bag again and again until interrupted (/clock goes back to its start each time)")
-    p.add_argument("--linger", type=float, default=0.5, metavar="SECONDS",
+    p.add_argument("--linger", type=non_negative_float, default=0.5, metavar="SECONDS",
                    help="keep the publishers up this long after the last message (reliable delivery)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    full = list(sys.argv if argv is None else ["mambatrack-play", *argv])
-    args = build_parser().parse_args(remove_ros_args(full)[1:])
+    prog, *rest = sys.argv if argv is None else ["mambatrack-play", *argv]
+    ours, ros = split_ros_args(rest)
+    args = build_parser().parse_args(ours)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         remap = parse_remap(args.remap)
@@ -205,7 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     # rclpy's own handler would shut the context down under a publish (RCLError: publisher's context is
     # invalid): until the player exists a signal is a KeyboardInterrupt, then it only stops the player
-    rclpy.init(args=full, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=[prog, *ros], signal_handler_options=SignalHandlerOptions.NO)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     node = Node("mambatrack_play")
     try:
@@ -226,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if player.stopped:
             print("mambatrack-play: interrupted", file=sys.stderr)
             return 0 if args.loop else 130  # a loop ends no other way
-        time.sleep(max(args.linger, 0.0))
+        time.sleep(args.linger)
     except (BagError, ValueError) as err:
         print(f"mambatrack-play: error: {err}", file=sys.stderr)
         return 1

@@ -3,7 +3,9 @@
 Subscriptions are raw (the CDR bytes go to the bag undecoded), created as topics appear on the graph, with
 the publishers' QoS (reliable only when every publisher is, latched only when every publisher is), the
 rule ``ros2 bag record`` follows so that it matches every publisher. Record time is the receive time on the
-node's clock: system time, or bag time from /clock with ``--use-sim-time``.
+node's clock: system time, or bag time from /clock with ``--use-sim-time``; then, as ``ros2 bag record``,
+nothing is subscribed before the first /clock (a message stamped 0 would start the bag in 1970). The look
+for new topics and ``--duration`` run on the steady clock either way: sim time may stand still.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import rclpy
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -25,6 +28,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 
 from mambatrack_ros.bag.io import BagError, BagThread, message_class, typestore
+from mambatrack_ros.cli_args import positive_float
 
 log = logging.getLogger(__name__)
 
@@ -60,14 +64,16 @@ class BagRecorder:
         self._closed = False
         self._bag = BagThread(Path(path), storage)
         self.discover()
-        self._timer = node.create_timer(discovery_period, self.discover)
+        self._timer = node.create_timer(discovery_period, self.discover, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     @property
     def subscribed(self) -> list[str]:
         return sorted(t for t, sub in self._subs.items() if sub is not None)
 
     def discover(self) -> None:
-        """Subscribe to wanted topics that have appeared since the last look."""
+        """Subscribe to wanted topics that have appeared since the last look (on sim time, once /clock has come)."""
+        if self.node.get_clock().now().nanoseconds == 0:
+            return
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self._subs or not self._wanted(topic):
                 continue
@@ -120,11 +126,14 @@ class BagRecorder:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mambatrack-record", description=__doc__.split("\n\n")[0])
     p.add_argument("topics", nargs="*", help="topics to record")
-    p.add_argument("-a", "--all", action="store_true", help="record every topic (not /rosout, /parameter_events)")
+    p.add_argument("-a", "--all", action="store_true",
+                   help="record every topic but /rosout and /parameter_events (/clock too, as ros2 bag record -a; "
+                        "mambatrack-play skips it while it publishes its own)")
     p.add_argument("-o", "--output", type=Path, required=True, help="bag folder to create")
     p.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
-    p.add_argument("-d", "--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--use-sim-time", action="store_true", help="stamp with /clock time instead of system time")
+    p.add_argument("-d", "--duration", type=positive_float, help="stop after this many seconds (of steady time)")
+    p.add_argument("--use-sim-time", action="store_true",
+                   help="stamp with /clock time instead of system time; nothing is recorded before the first /clock")
     return p
 
 
@@ -152,7 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
     spinner.start()
-    print(f"recording {'all topics' if args.all else ' '.join(args.topics)} to {args.output}", flush=True)
+    print(f"recording {'all topics' if args.all else ' '.join(args.topics)} to {args.output}"
+          f"{' from the first /clock on' if args.use_sim_time else ''}", flush=True)
     started = time.monotonic()
     stop.wait(args.duration)
     executor.shutdown(timeout_sec=2.0)
