@@ -129,6 +129,13 @@ def test_lifecycle_walk_with_detections_only_while_active(tmp_path):
 
         assert manager.change(Transition.TRANSITION_CLEANUP)
         assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+        assert manager.change(Transition.TRANSITION_CONFIGURE) and manager.change(Transition.TRANSITION_ACTIVATE)
+        client.wait_for_subscribers(camera)
+        roi.publish(box_to_roi((60.0, 100.0, 40.0, 40.0)))
+        _, got = _frames(camera, detections, 2.0)
+        ids = {d.id for m in got for d in m.detections}
+        assert ids == {"2"}, f"track ids go on after cleanup and configure: {ids}"
+        assert manager.change(Transition.TRANSITION_DEACTIVATE) and manager.change(Transition.TRANSITION_CLEANUP)
         assert manager.change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)
         proc.proc.wait(30)
     assert proc.proc.returncode == 0

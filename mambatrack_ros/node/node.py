@@ -115,6 +115,7 @@ class MambaTrackNode(LifecycleNode):
         self._last_enhanced = False
         self._forget_track()
         self._threads = 0
+        self._tracks_before = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
         """Set by the shutdown transition: the process may exit."""
@@ -174,7 +175,8 @@ class MambaTrackNode(LifecycleNode):
             settings = settings_from_values(self._parameter_values())
             self._threads = apply_threads(settings.threads)  # before the model's first op
             pipeline = TrackingPipeline(settings.tracker, settings.initial_roi, settings.initial_prompt,
-                                        settings.max_prompt_length, scale_16bit=settings.scale_16bit)
+                                        settings.max_prompt_length, scale_16bit=settings.scale_16bit,
+                                        tracks_before=self._tracks_before)
             pipeline.warm_up()
         except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA asked for but absent
             self._configure_error = err
@@ -224,7 +226,10 @@ class MambaTrackNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
-        """Free the model; pending commands go with it."""
+        """Free the model; pending commands go with it. Track ids go on after the next configure, so a consumer
+        never takes a new track for the one before the cleanup.
+        """
+        self._tracks_before = self._pipeline.tracks_started
         self._pipeline, self._settings, self._mailbox = None, None, Mailbox()
         self._forget_track()
         if self._managed:
@@ -240,6 +245,8 @@ class MambaTrackNode(LifecycleNode):
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         """An unexpected exception in a transition: back to unconfigured, with nothing open."""
         self._close_endpoints()
+        if self._pipeline is not None:
+            self._tracks_before = self._pipeline.tracks_started
         self._pipeline, self._settings = None, None
         self.get_logger().error(f"lifecycle transition failed from {state.label}; back to unconfigured")
         return TransitionCallbackReturn.SUCCESS

@@ -46,14 +46,15 @@ class TrackingPipeline:
 
     def __init__(self, tracker_config: TrackerConfig, initial_box: Box | None = None, prompt: str = "",
                  max_prompt_chars: int = DEFAULT_MAX_PROMPT_CHARS, tracker: Tracker | None = None,
-                 scale_16bit: tuple[int, int] | None = None) -> None:
+                 scale_16bit: tuple[int, int] | None = None, tracks_before: int = 0) -> None:
+        """``tracks_before``: tracks an earlier pipeline of the same node started, so that ids go on from there."""
         self.tracker = tracker if tracker is not None else Tracker(tracker_config)
         self.max_prompt_chars = max_prompt_chars
         self.scale_16bit = scale_16bit
         """How 16-bit images become 8-bit: a fixed range of counts, or None for each frame's own
         (`msg_adapters.parse_scale_16bit`)."""
         self._pending_box: Box | None = None if initial_box is None else check_box(initial_box, "initial ROI")
-        self._serial = 0
+        self._serial = tracks_before
         self._track_size = (0, 0)  # width, height of the frames the track started on
         if prompt:
             self.on_prompt(prompt)
@@ -62,6 +63,11 @@ class TrackingPipeline:
     def track_id(self) -> str:
         """Changes at every (re)start, so consumers can tell one track from the next; '' before the first."""
         return str(self._serial) if self._serial else ""
+
+    @property
+    def tracks_started(self) -> int:
+        """Tracks started so far, those of ``tracks_before`` included."""
+        return self._serial
 
     @property
     def prompt(self) -> str:
