@@ -73,3 +73,15 @@ def test_demo_finds_the_dds_profile_in_an_install_else_the_source_tree(tmp_path,
     monkeypatch.setenv("AMENT_PREFIX_PATH", str(tmp_path))
     assert installed_file("params/fastdds.xml") == tmp_path / "share/mambatrack_ros/params/fastdds.xml"
     assert installed_file("params/no_such.xml") is None
+
+
+def test_demo_mistakes_are_one_line_before_anything_runs(tmp_path, capsys):
+    from mambatrack_ros.demo.demo import main
+
+    with pytest.raises(SystemExit):  # one frame is the start box alone: a perfect score by construction
+        main(["--frames", "1", "--out", str(tmp_path / "d")])
+    assert "argument --frames: expected at least 2 frames" in capsys.readouterr().err
+    taken = tmp_path / "a_file"
+    taken.write_text("")
+    assert main(["--out", str(taken)]) == 1
+    assert capsys.readouterr().err.strip().startswith("mambatrack-demo: error: [Errno 17] File exists")

@@ -196,6 +196,30 @@ def test_resume_refuses_results_of_other_weights(dataset: Path, tmp_path: Path) 
         run_tracker(parse_tracker_spec("mil"), seqs, out, RunOptions(max_frames=2), progress=False)
 
 
+def test_resume_refuses_a_result_of_another_sequence_of_the_same_name(dataset: Path, tmp_path: Path) -> None:
+    """Two datasets in folders of one name (or one made again) share result paths: the old boxes must not be
+    scored against the new ground truth."""
+    out = tmp_path / "results"
+    run_tracker(parse_tracker_spec("mil"), load_dataset(dataset)[:1], out, RunOptions(max_frames=4), progress=False)
+    assert run_tracker(parse_tracker_spec("mil"), load_dataset(dataset)[:1], out, RunOptions(max_frames=4),
+                       progress=False) == [], "the same sequence resumes"
+    other = tmp_path / "elsewhere" / dataset.name
+    _moving_square(other, "s1", n=7)  # same name, one frame more and other ground truth
+    with pytest.raises(ValueError, match="s1.txt was tracked on another s1"):
+        run_tracker(parse_tracker_spec("mil"), load_dataset(other)[:1], out, RunOptions(max_frames=4),
+                    progress=False)
+
+
+def test_the_runtime_a_spec_resolves_to_is_part_of_its_fingerprint() -> None:
+    from mambatrack_ros.evaluation.trackers import fingerprint
+
+    default = fingerprint(parse_tracker_spec("mambatrack:tiny"))
+    torch_run = fingerprint(parse_tracker_spec("mambatrack:tiny,runtime=torch"))
+    assert "runs_on" not in default, "the default key is what runs made before it had"
+    assert torch_run["runs_on"] == "cpu/torch" and default == {k: v for k, v in torch_run.items() if k != "runs_on"}
+    assert fingerprint(parse_tracker_spec("mambatrack:tiny,device=cpu")) == default
+
+
 def test_fingerprint_follows_the_checkpoint_bytes(tmp_path: Path) -> None:
     from mambatrack_ros.evaluation.trackers import fingerprint
 

@@ -31,6 +31,7 @@ from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.convert import convert_synthetic
 from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.bag.progress import Progress
+from mambatrack_ros.cli_args import positive_float, positive_int
 from mambatrack_ros.demo.child import LoggedChild
 from mambatrack_ros.demo.contact_sheet import SheetFrame, contact_sheet, save_png, write_video
 from mambatrack_ros.evaluation.metrics import score
@@ -249,23 +250,32 @@ def summary_lines(figures: dict, checkpoint: str, fps: float, rate: float, promp
     return lines
 
 
+def _frames(text: str) -> int:
+    """The first frame is the given box, scored perfect by construction: a score needs a second frame."""
+    frames = positive_int(text)
+    if frames < 2:
+        raise argparse.ArgumentTypeError(f"expected at least 2 frames (the first is the start box), got {text!r}")
+    return frames
+
+
 def build_parser() -> argparse.ArgumentParser:
     d = NightFlightConfig()
     p = argparse.ArgumentParser(prog="mambatrack-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
     p.add_argument("--seed", type=int, default=7, help="which synthetic flight (default 7)")
-    p.add_argument("--frames", type=int, default=100)
-    p.add_argument("--fps", type=float, default=10.0, help="camera rate of the flight (default 10)")
+    p.add_argument("--frames", type=_frames, default=100, help="frames of the flight, at least 2 (default 100)")
+    p.add_argument("--fps", type=positive_float, default=10.0, help="camera rate of the flight (default 10)")
     p.add_argument("--target", choices=("vehicle", "person", "random"), default="vehicle")
     p.add_argument("--width", type=int, default=d.width)
     p.add_argument("--height", type=int, default=d.height)
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1: real time)")
+    p.add_argument("--rate", type=positive_float, default=1.0, help="playback speed factor (default 1: real time)")
     tracker = p.add_argument_group("tracker (the node's parameters)")
     add_tracker_arguments(tracker)
     add_threads_argument(tracker)
     p.add_argument("--video", action="store_true", help="also write annotated.mp4")
-    p.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for the node to start")
-    p.add_argument("--drain-timeout", type=float, default=30.0,
+    p.add_argument("--ready-timeout", type=positive_float, default=120.0,
+                   help="seconds to wait for the node to start")
+    p.add_argument("--drain-timeout", type=positive_float, default=30.0,
                    help="seconds to wait after playback for the node's last answer")
     return p
 
@@ -277,8 +287,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if warning:
         print(f"mambatrack-demo: warning: {warning}", file=sys.stderr)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     try:
+        out.mkdir(parents=True, exist_ok=True)
         config = NightFlightConfig(width=args.width, height=args.height, num_frames=args.frames, fps=args.fps,
                                    target=args.target)
         bag, reused = demo_bag(out / f"night_flight_seed{args.seed}", config, args.seed)

@@ -5,13 +5,15 @@ Files follow the MMOT / got10k layout so other toolkits read them and theirs are
 ``<results>/<tracker>/times/<seq>_time.txt`` (seconds per frame). Each file is written to a temporary name
 and renamed, so a file that exists is complete: an interrupted run resumes by skipping those.
 ``<results>/<tracker>/run.json`` records the tracker's identity (checkpoint hash, options): resuming with
-different weights under the same name is refused rather than mixing results.
+different weights under the same name is refused rather than mixing results. ``sources/<seq>.txt`` records
+what each result was tracked on (`source_fingerprint`): another sequence of the same name is refused too.
 
 The darkened-day protocol renders frame ``i`` of sequence ``s`` with ``SequenceDarkener(sequence_seed(seed,
 s))(frame, i)``: one night look per sequence and fresh noise per frame, identical on every run and process.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -81,10 +83,31 @@ def _atomic_savetxt(path: Path, data: np.ndarray, fmt: str, delimiter: str = ","
     os.replace(tmp, path)
 
 
+def source_fingerprint(seq: Sequence) -> str:
+    """What a result was tracked on: the ground truth and the frames' count, names and sizes (a stat, not a read).
+
+    Two datasets of one folder name, or a sequence rendered again in place, share a result path; without this
+    their old boxes would be scored against the new ground truth.
+    """
+    digest = hashlib.sha256(np.ascontiguousarray(seq.gt, np.float64).tobytes())
+    for frame in (seq.frames[0], seq.frames[len(seq) // 2], seq.frames[-1]):
+        digest.update(f"{frame.name}:{frame.stat().st_size};".encode())
+    return f"{len(seq)}:{digest.hexdigest()}"
+
+
+def _source_path(results_dir: Path, tracker: str, seq: str) -> Path:
+    return Path(results_dir) / tracker / "sources" / f"{seq}.txt"
+
+
 def is_done(results_dir: Path, tracker: str, seq: Sequence, options: RunOptions) -> bool:
+    """Whether ``seq`` has a complete result; ValueError when it is one of another sequence of the same name."""
     path = result_path(results_dir, tracker, seq.name)
     if not path.is_file():
         return False
+    source = _source_path(results_dir, tracker, seq.name)
+    if source.is_file() and source.read_text().strip() != source_fingerprint(seq):  # none: an older run's result
+        raise ValueError(f"{path} was tracked on another {seq.name} (other frames or ground truth: another dataset "
+                         "of the same folder name, or one made again); remove it or give another --out")
     try:
         return len(read_boxes(path)) == expected_rows(seq, options)
     except ValueError:
@@ -134,10 +157,13 @@ def track_sequence(tracker: SequenceTracker, seq: Sequence, options: RunOptions,
     return boxes, times
 
 
-def write_result(results_dir: Path, tracker: str, seq: str, boxes: np.ndarray, times: np.ndarray) -> Path:
-    path = result_path(results_dir, tracker, seq)
-    _atomic_savetxt(path.parent / "times" / f"{seq}_time.txt", times.reshape(-1, 1), "%.8f")
-    _atomic_savetxt(path, boxes, "%.3f")  # last, so "result exists" implies "times exist"
+def write_result(results_dir: Path, tracker: str, seq: Sequence, boxes: np.ndarray, times: np.ndarray) -> Path:
+    path = result_path(results_dir, tracker, seq.name)
+    source = _source_path(results_dir, tracker, seq.name)
+    source.parent.mkdir(parents=True, exist_ok=True)
+    source.write_text(source_fingerprint(seq) + "\n")
+    _atomic_savetxt(path.parent / "times" / f"{seq.name}_time.txt", times.reshape(-1, 1), "%.8f")
+    _atomic_savetxt(path, boxes, "%.3f")  # last, so "result exists" implies "times and source exist"
     return path
 
 
@@ -177,7 +203,7 @@ def _run_job(spec: TrackerSpec, seq: Sequence, options: RunOptions, results_dir:
         boxes, times = track_sequence(_tracker_for(spec), seq, options, tick)
     except Exception as exc:
         raise RuntimeError(f"{spec.name} failed on sequence {seq.name!r}: {exc}") from exc
-    write_result(results_dir, spec.name, seq.name, boxes, times)
+    write_result(results_dir, spec.name, seq, boxes, times)
     return seq.name, len(boxes), time.perf_counter() - start
 
 
@@ -251,7 +277,7 @@ def run_tracker(spec: TrackerSpec, sequences: list[Sequence], results_dir: Path,
                 boxes, times = track_sequence(tracker, seq, options, bar.frame)
             except Exception as exc:
                 raise RuntimeError(f"{spec.name} failed on sequence {seq.name!r}: {exc}") from exc
-            write_result(results_dir, spec.name, seq.name, boxes, times)
+            write_result(results_dir, spec.name, seq, boxes, times)
             bar.sequence(seq.name)
     else:
         _run_pool(spec, todo, results_dir, options, jobs, bar, threads)

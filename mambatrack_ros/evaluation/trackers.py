@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import importlib.util
 import logging
 import os
 from dataclasses import dataclass
@@ -40,8 +41,8 @@ _NANO_DIR_ENV = {"nano": ("NANOTRACK_DIR", "v2"), "nano3": ("NANOTRACK3_DIR", "v
 _SPEC_OPTIONS = {"enhance": "enhance_mode", **{name: name for name in OPTIONS if name != "checkpoint"}}
 """Spec key -> tracker option; the checkpoint is the spec's target."""
 _SAME_BOXES = ("device", "preset", "runtime")
-"""Options that change where a tracker runs or what is checked, not its boxes: left out of names and
-fingerprints."""
+"""Options that change where a tracker runs or what is checked, not its function: left out of names and of the
+options in a fingerprint (device and runtime enter it as what they resolve to, `_runs_on`)."""
 _OPENCV_SEED = 20250101
 
 
@@ -256,6 +257,20 @@ def build_tracker(spec: TrackerSpec, threads: int | None = None) -> SequenceTrac
     raise ValueError(f"tracker {spec.name!r} ({spec.kind}) has result files only; it cannot be run")
 
 
+def _runs_on(spec: TrackerSpec) -> str:
+    """Device and runtime a mambatrack spec resolves to. They do not change the function, but they change its
+    rounding, and on the edge of a loss one rounding keeps the target where another drops it (model card): a
+    result of one is not a result of the other.
+    """
+    from mambatrack_ros.tracking.tracker import resolve_device
+
+    device = resolve_device(str(spec.option("device"))).type
+    runtime = str(spec.option("runtime"))
+    if device != "cpu" or runtime == "torch":
+        return f"{device}/torch"
+    return f"cpu/{'onnxruntime' if importlib.util.find_spec('onnxruntime') else 'torch'}"
+
+
 def fingerprint(spec: TrackerSpec) -> dict[str, str]:
     """What makes two runs of a tracker comparable: kind, options, and the exact weights or library.
 
@@ -280,6 +295,9 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
         if windows and spec.option("redetect_crops"):
             parts.append(f"crops={spec.option('redetect_crops')}")
         out["redetect"] = ":".join(parts)
+        runs_on = _runs_on(spec)
+        if runs_on != "cpu/onnxruntime":  # what every run before this key was (and still is, by default)
+            out["runs_on"] = runs_on
     elif spec.kind == "nano":
         out["onnx_sha256"] = hashlib.sha256(b"".join(p.read_bytes() for p in nanotrack_files(spec.target))
                                             ).hexdigest()
