@@ -1,7 +1,8 @@
 """Argument types the commands share.
 
 argparse prints an ArgumentTypeError's own words, and for a ValueError only "invalid <type> value: '...'", so every
-parser with something to say about a bad value goes through `argument_type`.
+parser with something to say about a bad value goes through `argument_type`, and every number is checked by
+`int_range` or `number_range` with words that say what is accepted.
 """
 from __future__ import annotations
 
@@ -25,17 +26,6 @@ def argument_type(parse: Callable[[str], T], name: str) -> Callable[[str], T]:
     return checked
 
 
-def positive_int(text: str) -> int:
-    """A count such as ``--max-frames``: 0 or a negative number would mean nothing, so it is refused."""
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
 def in_range(value: float, *, positive: bool) -> bool:
     """Whether ``value`` is finite and > 0 (``positive``) or >= 0: an inf rate or duration overflows a later
     conversion or waits forever, and nan passes no comparison, so either would fail far from its option.
@@ -43,21 +33,33 @@ def in_range(value: float, *, positive: bool) -> bool:
     return math.isfinite(value) and (value > 0 if positive else value >= 0)
 
 
-def _number(text: str, positive: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not in_range(value, positive=positive):
-        raise argparse.ArgumentTypeError(f"expected a finite number {'>' if positive else '>='} 0, got {text!r}")
-    return value
+def _checked(convert: Callable[[str], T], accepted: Callable[[T], bool], words: str, name: str) -> Callable[[str], T]:
+    def parse(text: str) -> T:
+        try:
+            value = convert(text)
+        except ValueError:
+            raise ValueError(f"expected {words}, got {text!r}") from None
+        if not accepted(value):
+            raise ValueError(f"expected {words}, got {text!r}")
+        return value
+
+    return argument_type(parse, name)
 
 
-def positive_float(text: str) -> float:
-    """A rate or a duration: finite and above 0."""
-    return _number(text, positive=True)
+def int_range(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An integer in [low, high] (no upper bound when None): a count, a size."""
+    words = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
+    return _checked(int, lambda v: v >= low and (high is None or v <= high), words, "integer")
 
 
-def non_negative_float(text: str) -> float:
-    """A wait that may be none: finite and at least 0."""
-    return _number(text, positive=False)
+def number_range(low: float, high: float = math.inf, *, low_open: bool = False) -> Callable[[str], float]:
+    """A finite number in [low, high] (``low_open``: above ``low``): a rate, a duration, a probability."""
+    words = ("a finite number " + (f"{'>' if low_open else '>='} {low:g}" if high == math.inf
+                                   else f"in {'(' if low_open else '['}{low:g}, {high:g}]"))
+    return _checked(float, lambda v: math.isfinite(v) and (v > low if low_open else v >= low) and v <= high,
+                    words, "number")
+
+
+positive_int = int_range(1)
+positive_float = number_range(0.0, low_open=True)
+non_negative_float = number_range(0.0)

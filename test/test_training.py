@@ -5,6 +5,7 @@ shrunken model of the tiny preset's structure, so the whole file takes seconds o
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import socket
 import subprocess
@@ -22,6 +23,7 @@ from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, re
 from mambatrack_ros.model.mambatrack import build_model
 from mambatrack_ros.model.presets import get_preset
 from mambatrack_ros.tracking.tracker import TrackerConfig
+from mambatrack_ros.training import runtime
 from mambatrack_ros.training.runtime import Dist, Interrupted, Stage, TrainConfig, param_groups, run
 from mambatrack_ros.training.sampling import PairConfig, PairDataset, jitter_box
 from mambatrack_ros.training.sources import Clip, ClipSource
@@ -207,6 +209,40 @@ def test_resume_with_another_length_moves_a_learning_rate_drop_still_ahead(tmp_p
     assert sched["_last_lr"] == pytest.approx([0.1 * lr for lr in sched["base_lrs"]]), "no drop at step 4"
     with pytest.raises(ValueError, match="cannot move the learning-rate drop from step 4 to 5 at step 6"):
         run(cfg(10, 0.5), tracker_stage(), resume=str(tmp_path / "run" / "last.pt"))
+
+
+def test_resume_with_other_options_is_refused_naming_each(tmp_path):
+    """The optimiser and data would go on as before while last.pt recorded the new values; cadence may change."""
+    cfg = dataclasses.replace(_cfg(tmp_path, 1), lr_drop_at=5.0)  # the drop stays ahead when the run grows
+    first = run(cfg, tracker_stage())
+    other = dataclasses.replace(cfg, lr=1e-3, batch_size=4, seed=3)
+    with pytest.raises(ValueError, match=r"other options \(--batch-size 2 -> 4, --lr 0.0004 -> 0.001, --seed 0 -> 3\)"):
+        run(other, tracker_stage(), resume=str(first))
+    cadence = dataclasses.replace(cfg, steps=2, log_every=2, ckpt_every_s=5.0, val_every=3)
+    assert read_checkpoint(run(cadence, tracker_stage(), resume=str(first)))["training"]["step"] == 2
+
+
+def test_last_pt_is_saved_before_the_final_validation_and_again_with_its_scores(tmp_path):
+    def build(validate):
+        def stage(resumed, d: Dist) -> Stage:
+            m = resumed if resumed is not None else small_model()
+            return Stage(m, TrackerObjective(m), pairs(), validate=validate, select_metric="auc")
+        return stage
+
+    def broken(model):
+        raise RuntimeError("validation broke")
+
+    with pytest.raises(RuntimeError, match="validation broke"):
+        run(_cfg(tmp_path, 2, "broken"), build(broken))
+    assert read_checkpoint(tmp_path / "broken" / "last.pt")["training"]["step"] == 2, "the training is kept"
+    last = read_checkpoint(run(_cfg(tmp_path, 2), build(lambda m: {"auc": 0.5})))["training"]
+    assert last["history"]["val"] == [{"step": 2, "auc": 0.5}] and last["best"] == 0.5
+
+
+def test_a_batch_that_does_not_split_over_the_processes_is_refused(tmp_path, monkeypatch):
+    monkeypatch.setattr(runtime, "setup_distributed", lambda: Dist(world=2))
+    with pytest.raises(ValueError, match="--batch-size 3 does not split evenly over 2 processes"):
+        run(dataclasses.replace(_cfg(tmp_path, 1), batch_size=3), tracker_stage())
 
 
 def test_a_checkpoint_of_another_preset_or_stage_is_refused(tmp_path):

@@ -98,6 +98,10 @@ def test_data_specs_are_checked():
         parse_spec("imagenet=/x", TRACKER_KINDS)
     with pytest.raises(ValueError, match="needs a path"):
         parse_spec("coco", TRACKER_KINDS)
+    assert parse_spec("seq=/data/a:b/c", TRACKER_KINDS).path == "/data/a:b/c", "a ':' followed by a folder"
+    for text in ("seq=/data/UAV123:-1", "seq=/data/UAV123:abc", "seq=/data/UAV123:nan", "synthetic:inf", "day=/x:0"):
+        with pytest.raises(ValueError, match=r"weight '.*' is not a number > 0"):
+            parse_spec(text, TRACKER_KINDS + ("day",))
 
 
 def test_prompt_fallbacks():
@@ -184,6 +188,13 @@ def test_enhancer_feature_term_without_a_tracker_to_read_is_refused(tmp_path):
     cv2.imwrite(str(tmp_path / "0001.jpg"), np.full((64, 64, 3), 90, np.uint8))
     with pytest.raises(SystemExit, match="--feature-weight needs --init"):
         main(["enhancer", "--out", str(tmp_path / "run"), "--feature-weight", "1", "--data", f"day={tmp_path}"])
+
+
+def test_enhancer_refuses_a_data_weight_it_would_ignore(tmp_path, capsys):
+    from mambatrack_ros.training.cli import main
+
+    assert main(["enhancer", "--out", str(tmp_path / "run"), "--data", f"day={tmp_path}:3"]) == 2
+    assert "the enhancer draws all its images alike and takes no :WEIGHT" in capsys.readouterr().err
 
 
 def test_enhancer_contact_sheet_has_three_views_per_photo():

@@ -8,6 +8,7 @@ Enhancer kinds: `day` (normal-light frames to darken: a sequence folder, a datas
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,7 @@ from mambatrack_ros.training.sources import Clip, ClipSource, PatchSource, Sourc
 
 TRACKER_KINDS = ("synthetic", "seq", "trackingnet", "webuav3m", "coco", "patches")
 ENHANCER_KINDS = ("day", "lol")
-_SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)(=(?P<path>.+?))?(:(?P<weight>[0-9]*\.?[0-9]+))?$")
+_SPEC = re.compile(r"^(?P<kind>[a-z0-9_]+)(=(?P<path>.+?))?(:(?P<weight>[^:/]*))?$")  # a weight has no "/"
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,18 @@ def parse_spec(text: str, kinds: tuple[str, ...]) -> DataSpec:
         raise ValueError(f"--data {text!r}: expected KIND[=PATH][:WEIGHT] with KIND one of {', '.join(kinds)}")
     if m["kind"] != "synthetic" and not m["path"]:
         raise ValueError(f"--data {text!r}: {m['kind']} needs a path (KIND=PATH)")
-    return DataSpec(m["kind"], m["path"] or "", float(m["weight"] or 1.0))
+    return DataSpec(m["kind"], m["path"] or "", 1.0 if m["weight"] is None else _weight(text, m["weight"]))
+
+
+def _weight(text: str, weight: str) -> float:
+    """Positive and finite in both stages: a source of weight 0 would never be drawn."""
+    try:
+        value = float(weight)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"--data {text!r}: weight {weight!r} is not a number > 0")
+    return value
 
 
 def read_sequences(path: str | Path) -> list[Sequence]:

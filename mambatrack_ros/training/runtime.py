@@ -74,6 +74,15 @@ class TrainConfig:
     teacher_weight: float = 1.0
     gt_weight: float = 1.0  # stage 2: weight of the ground-truth losses (0 with a teacher: its answers only)
     depth: int = 0  # Vim layers instead of the preset's (a student shallower than its teacher); 0 = the preset's
+    crop: int = 128  # stage 1: training crop side
+    val_pairs: int = 48  # stage 1: held-out pairs scored by PSNR / SSIM
+    feature_weight: float = 0.0  # stage 1: weight of the stem-feature term (0 = L1 only)
+    mild_prob: float = 0.2  # stage 1: share of barely darkened pairs
+    val: list[str] = field(default_factory=list)  # stage 2: validation sets, as given
+    val_dark: list[str] = field(default_factory=list)  # stage 2: validation sets scored darkened
+    val_frames: int = 0  # stage 2: frames scored per validation sequence (0: all)
+    val_seqs: int = 0  # stage 2: sequences scored per validation set (0: all)
+    val_enhance: str = "never"  # stage 2: the tracker's enhance_mode during validation
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -188,8 +197,35 @@ class Stage:
     scheduled: tuple[str, ...] = ()  # parameter prefixes that `at_step` may unfreeze (in the optimiser)
 
 
+MAY_CHANGE = frozenset({"out", "workers", "threads", "log_every", "ckpt_every_s", "val_every", "steps", "lr_drop_at"})
+"""Options a resumed run may change: where it writes, how fast it reads, how often it logs, saves and validates;
+``steps`` and ``lr_drop_at`` move the learning-rate drop, which `retime_schedule` allows while it is ahead."""
+
+
+def _flag(name: str, value: Any) -> tuple[str, Any]:
+    """The command-line spelling of a config field and its value (``amp`` is given as ``--no-amp``)."""
+    return ("--no-amp", not value) if name == "amp" else (f"--{name.replace('_', '-')}", value)
+
+
+def check_same_run(path: Path, stored: dict[str, Any], cfg: TrainConfig) -> None:
+    """Refuse to resume with options other than the run's: the optimiser and data would go on as before while
+    ``last.pt`` recorded the new values. Fields a checkpoint predates are not compared.
+    """
+    changed = []
+    for name, value in cfg.to_dict().items():
+        if name in MAY_CHANGE or name not in stored or stored[name] == value:
+            continue
+        (flag, old), (_, new) = _flag(name, stored[name]), _flag(name, value)
+        changed.append(f"{flag} {old!r} -> {new!r}")
+    if changed:
+        raise ValueError(f"{path}: this run was started with other options ({', '.join(changed)}); resume with "
+                         "the run's own options, or start a new run in another --out")
+
+
 def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> tuple[nn.Module, dict]:
-    """Model and training state of a checkpoint; a checkpoint of another preset or stage is refused."""
+    """Model and training state of a checkpoint; a checkpoint of another preset or stage, or of the same stage
+    with other options, is refused.
+    """
     model = load_checkpoint(path, device=device, expect_preset=cfg.preset)
     state = read_checkpoint(path, expect_preset=cfg.preset).get("training")
     if not state:
@@ -197,6 +233,7 @@ def load_training_state(path: Path, cfg: TrainConfig, device: torch.device) -> t
     if state["config"]["stage"] != cfg.stage:
         raise CheckpointError(f"{path}: is a {state['config']['stage']!r} stage checkpoint; this run is "
                               f"stage {cfg.stage!r}")
+    check_same_run(path, state["config"], cfg)
     return model, state
 
 
@@ -345,6 +382,8 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
         apply_threads(cfg.threads)
     d = setup_distributed()
     log.info("%s stage: rank %d of world %d on %s", cfg.stage, d.rank, d.world, d.device)
+    if cfg.batch_size % d.world:  # each rank's share would be rounded, and the run's batch not the one asked for
+        raise ValueError(f"--batch-size {cfg.batch_size} does not split evenly over {d.world} processes")
     if d.main:
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed + d.rank)
@@ -355,13 +394,15 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     stage = build_stage(resumed, d)
     stage.model.to(d.device)
     r = _Run(cfg, stage, d, state)
-    per_rank = max(1, cfg.batch_size // d.world)
+    per_rank = cfg.batch_size // d.world
     loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(r.step, cfg.steps, per_rank, d.rank,
                         d.world), num_workers=cfg.workers)
     with _stop_on_signals() as stop:
         r.train(iter(loader), stop)
-    r.validate()
-    final = r.save("last.pt")
+    final = r.save("last.pt")  # before the final validation, so that a failing one costs no training
+    if stage.validate is not None:
+        r.validate()
+        r.save("last.pt")  # with the final scores
     if d.main:
         write_curves(r.history, r.out, cfg.stage)
     if d.world > 1:

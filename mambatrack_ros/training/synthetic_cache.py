@@ -5,9 +5,11 @@ folder holds `<seed>.npy` (frames, [N, H, W, 3] uint8 RGB) and `<seed>.json` (bo
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -20,10 +22,33 @@ log = logging.getLogger(__name__)
 MIN_VISIBILITY = 0.5  # frames where the canopy hides more of the target are never a template or search
 
 
+def _settings(config: NightFlightConfig) -> dict[str, Any]:
+    """What a flight depends on besides its seed, as JSON gives it back (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))
+
+
+def _check_rendered(meta_path: Path, settings: dict[str, Any]) -> None:
+    """A cached flight of other settings must not stand in for the one asked for. Flights cached before the
+    settings were recorded are checked on what they show: their frame count.
+    """
+    meta = json.loads(meta_path.read_text())
+    recorded = meta.get("settings", {"num_frames": len(meta["boxes"])})
+    differ = [f"{k} {v!r} (asked {settings.get(k)!r})" for k, v in recorded.items() if v != settings.get(k)]
+    if differ:
+        raise ValueError(f"{meta_path}: was rendered with {', '.join(differ)}; render into another folder, or "
+                         "delete the cache first")
+
+
 def render_cache(folder: str | Path, seeds: list[int], config: NightFlightConfig | None = None) -> Path:
-    """Render the flights of `seeds` that the folder does not hold yet."""
+    """Render the flights of `seeds` that the folder does not hold yet; those it holds must have `config`'s
+    settings (checked before anything is rendered).
+    """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    settings = _settings(config or NightFlightConfig())
+    for seed in seeds:
+        if (folder / f"{seed}.json").is_file():
+            _check_rendered(folder / f"{seed}.json", settings)
     for seed in seeds:
         meta = folder / f"{seed}.json"
         if meta.is_file():
@@ -32,7 +57,7 @@ def render_cache(folder: str | Path, seeds: list[int], config: NightFlightConfig
         np.save(folder / f"{seed}.npy", seq.frames)
         meta.write_text(json.dumps({"name": seq.name, "boxes": seq.boxes.tolist(),
                                     "visibility": seq.visibility.tolist(), "prompt": seq.prompt,
-                                    "attributes": list(seq.attributes), "seed": seed}))
+                                    "attributes": list(seq.attributes), "seed": seed, "settings": settings}))
         log.info("rendered %s (%d frames)", seq.name, len(seq))
     return folder
 

@@ -16,17 +16,30 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from mambatrack_ros.model.checkpoint import load_checkpoint
+from mambatrack_ros.model.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, resolve_checkpoint
 from mambatrack_ros.model.mambatrack import MambaTrack
 
 _EPS = 1e-6
+
+
+def _load_teacher(path: str | Path, device: torch.device) -> MambaTrack:
+    """The teacher checkpoint; a file that is not one of ours (NanoTrack's .pth, which --distill takes, is the
+    likely mix-up) gets that said, not torch's advice on unpickling it.
+    """
+    try:
+        read_checkpoint(path)
+    except CheckpointError:
+        what = "not a mambatrack_ros checkpoint" if resolve_checkpoint(path).is_file() else "file not found"
+        raise CheckpointError(f"--teacher {path}: {what}; it takes a tracker checkpoint such as the shipped "
+                              "tiny.pt") from None
+    return load_checkpoint(str(path), device=str(device))
 
 
 class OutputDistillation:
     """The frozen teacher (not a submodule: nothing of it is trained or saved) and the loss against it."""
 
     def __init__(self, path: str | Path, device: torch.device) -> None:
-        self.teacher: MambaTrack = load_checkpoint(str(path), device=str(device)).eval().requires_grad_(False)
+        self.teacher: MambaTrack = _load_teacher(path, device).eval().requires_grad_(False)
         self._feat: list[Tensor] = []
         self.teacher.head.register_forward_pre_hook(lambda module, args: self._feat.append(args[0]))
 
