@@ -140,8 +140,9 @@ def _to_8bit(native: np.ndarray, counts: tuple[int, int] | None) -> np.ndarray:
         high = max(high, low + 1)
     else:
         low, high = counts
-    # saturates at 0, so counts under LO go black (a bare int would subtract from the first channel only)
-    shifted = cv2.subtract(native, (float(low),) * 4) if low else native
+    # saturates at 0, so counts under LO go black; an array, since a scalar is ambiguous to OpenCV (an int
+    # subtracts from the first channel only, a 4-tuple is read as a 4x1 array when the image is 1x1)
+    shifted = cv2.subtract(native, np.full_like(native, low)) if low else native
     return cv2.convertScaleAbs(shifted, alpha=255.0 / (high - low))  # saturates at 255 above HI
 
 

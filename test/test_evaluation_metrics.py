@@ -113,3 +113,13 @@ def test_bad_shapes_are_named() -> None:
         ope_scores(GT, GT[:, :3])
     with pytest.raises(ValueError, match="invalid_gt"):
         ope_scores(GT, GT, invalid_gt="vot")  # type: ignore[arg-type]
+
+
+def test_score_takes_frames_in_stamp_order_and_a_first_frame_without_a_box_is_a_miss() -> None:
+    from mambatrack_ros.evaluation.metrics import score
+
+    gt = {10: (0.0, 0.0, 10.0, 10.0), 20: (5.0, 5.0, 10.0, 10.0)}
+    late_start = score({10: None, 20: gt[20]}, gt)  # the ROI came with the second frame
+    assert late_start.auc == pytest.approx(score({20: gt[20], 10: None}, gt).auc), "insertion order is no order"
+    assert late_start.success_50 == pytest.approx(0.5)
+    assert score({10: None, 20: None}, gt).auc == 0.0, "a run that tracked nothing scores nothing"

@@ -123,6 +123,13 @@ def test_a_fixed_16bit_range_clips_outside_it_in_every_channel(rgb, encoding):
     assert (out[counts <= 7500] == 0).all() and (out[counts >= 8500] == 255).all()
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (1, 4), (4, 1), (2, 2)])
+def test_tiny_16bit_images_keep_their_shape(shape):
+    counts = np.full(shape, 8000, np.uint16)
+    for scale in ("auto", "full", "7000,9000"):
+        assert image_to_rgb(_raw_image(counts, "mono16"), parse_scale_16bit(scale)).shape == (*shape, 3)
+
+
 def test_a_16bit_png_is_scaled_as_a_raw_16bit_image(rgb):
     counts = _thermal(rgb)
     _, buf = cv2.imencode(".png", counts)

@@ -104,3 +104,11 @@ def test_the_readme_table_gives_every_tracker_option_its_default() -> None:
     assert set(documented) == set(OPTIONS)
     for name, opt in OPTIONS.items():
         assert documented[name] == opt.default, (name, documented[name], opt.default)
+
+
+def test_numpy_scalars_are_numbers_and_come_out_as_python_ones() -> None:
+    import numpy as np
+
+    config = TrackerConfig(lost_frames=np.int64(3), score_threshold=np.float32(0.5))
+    assert (config.lost_frames, config.score_threshold) == (3, 0.5)
+    assert type(config.lost_frames) is int and type(config.score_threshold) is float

@@ -222,9 +222,19 @@ def test_bad_frames_are_rejected_naming_the_problem(model):
     assert tracker.update(scene(120)).state is TrackState.TRACKING  # still usable
 
 
+def test_a_frame_of_another_size_than_the_first_is_refused_and_the_track_kept(model):
+    tracker = make_tracker(model)
+    tracker.initialize(scene(120), BOX)
+    with pytest.raises(ValueError, match="frame is 160x120, but the track started on 320x240: initialize again"):
+        tracker.update(np.ascontiguousarray(scene(121)[::2, ::2]))
+    assert tracker.update(scene(121)).state is TrackState.TRACKING
+
+
 @pytest.mark.parametrize("box, match", [
     ((400.0, 10.0, 20.0, 20.0), "outside"), ((-30.0, 10.0, 20.0, 20.0), "outside"),
     ((10.0, 10.0, 0.0, 20.0), "width"), ((10.0, 10.0, 20.0), "box"),
+    ({10.0, 12.0, 20.0, 22.0}, "four numbers"), ("1234", "four numbers"), (b"\x10\x10\x20\x20", "four numbers"),
+    ((True, True, True, True), "four numbers"), ((0.0, 0.0, 1e160, 1e160), "too large"),
 ])
 def test_bad_boxes_are_rejected_naming_the_box(model, box, match):
     tracker = make_tracker(model)

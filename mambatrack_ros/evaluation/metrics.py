@@ -193,15 +193,19 @@ def ope_scores(pred: np.ndarray, gt: np.ndarray, force_first: bool = True,
 
 def score(boxes: dict[int, Box | None], groundtruth: dict[int, Box]) -> OPEScores | None:
     """OPE scores of boxes keyed by frame (a replay's or a live run's, by header stamp) over the frames that
-    have ground truth; a frame without a box counts as a miss. None when no frame has both.
+    have ground truth, in stamp order; a frame without a box counts as a miss, the first one too. None when no
+    frame has both.
+
+    The first frame is not forced to its ground truth, as OPE on a benchmark does: here the track may start late
+    (a ROI after the first frame, a dropped frame), and the frame it starts on reports the given box anyway.
     """
-    stamps = [s for s in boxes if s in groundtruth]
+    stamps = sorted(s for s in boxes if s in groundtruth)
     if not stamps:
         return None
     nan = (np.nan,) * 4
     pred = np.array([boxes[s] if boxes[s] is not None else nan for s in stamps], np.float64)
     gt = np.array([groundtruth[s] for s in stamps], np.float64)
-    return ope_scores(pred, gt)
+    return ope_scores(pred, gt, force_first=False)
 
 
 def aggregate(scores: Iterable[OPEScores], total: int | None = None) -> OPEScores:

@@ -21,8 +21,16 @@ from mambatrack_ros.types import Box
 
 
 def validate_box(box: Box, name: str = "box") -> Box:
-    """Return ``box`` as four floats; a ValueError names the box when it is malformed or empty."""
+    """Return ``box`` as four floats; a ValueError names the box when it is malformed or empty.
+
+    Only an ordered sequence or array of real numbers: a set has no order, and a string or bytes of four
+    characters, or four bools, would otherwise pass as numbers.
+    """
+    if isinstance(box, (str, bytes, bytearray, set, frozenset, dict)) or not hasattr(box, "__len__"):
+        raise ValueError(f"{name} must be four numbers (x, y, w, h), got {box!r}")
     try:
+        if any(isinstance(v, (bool, np.bool_)) for v in box):
+            raise TypeError("a bool is not a coordinate")
         values = tuple(float(v) for v in box)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name} must be four numbers (x, y, w, h), got {box!r}") from exc
@@ -32,6 +40,8 @@ def validate_box(box: Box, name: str = "box") -> Box:
         raise ValueError(f"{name} {values} has a non-finite value")
     if values[2] <= 0 or values[3] <= 0:
         raise ValueError(f"{name} {values} needs width and height > 0")
+    if not math.isfinite(values[2] * values[3]):  # a crop's side is sqrt(w * h): inf for such a box
+        raise ValueError(f"{name} {values} is too large")
     return values  # type: ignore[return-value]
 
 

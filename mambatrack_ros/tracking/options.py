@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import numbers
 import re
 from collections.abc import Mapping
 from typing import Any
@@ -81,7 +82,8 @@ class Option:
         naming ``label`` (how the front end calls the option), what is accepted and the value.
         """
         if self._accepted(value):
-            return float(value) if self.type is float else list(value) if self.type is list else value
+            convert = {float: float, int: int, list: list}.get(self.type)
+            return value if convert is None else convert(value)
         raise ValueError(f"{label} must be {self.describe()}, got {value!r}")
 
     def parse(self, text: str, label: str) -> Any:
@@ -103,7 +105,7 @@ class Option:
         if self.type is list:
             return isinstance(value, (list, tuple)) and len(value) == len(self.default) and all(
                 isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-        numeric = (int,) if self.type is int else (int, float)
+        numeric = numbers.Integral if self.type is int else numbers.Real  # numpy's scalars too
         if isinstance(value, bool) or not isinstance(value, numeric) or not math.isfinite(value):
             return False
         above = self.low is None or (value > self.low if self.low_open else value >= self.low)

@@ -109,6 +109,7 @@ class Tracker:
         self._start_box: Box | None = None
         self._size_scale = (1.0, 1.0)  # the first frame's width and height correction (size_calibration)
         self._warned_non_finite = False
+        self._frame_size: tuple[int, ...] = (0, 0)  # height, width of the frame the track started on
 
     # --- public API -------------------------------------------------------------------------------------
 
@@ -135,7 +136,8 @@ class Tracker:
     def initialize(self, frame: np.ndarray, box: Box, prompt: str | None = None) -> TrackResult:
         """Start (or restart) on ``box`` in ``frame``. ``prompt=None`` keeps the current prompt, ``""`` clears it.
 
-        Returns the result for this frame (the given box, score 1).
+        Returns the result for this frame: the given box clipped to the frame and to ``min_box_size``, score 1.
+        Later frames must have this frame's size.
         """
         with self._lock, torch.inference_mode():
             start = time.perf_counter()
@@ -155,6 +157,7 @@ class Tracker:
             self._size_scale = self._calibration(frame, box) if cfg.size_calibration > 0 else (1.0, 1.0)
             done = time.perf_counter()
             self._box = self._confident_box = self._start_box = self._confident_reported = box
+            self._frame_size = frame.shape[:2]
             self._scan = None
             self._warned_non_finite = False
             self._monitor.start()
@@ -176,6 +179,9 @@ class Tracker:
                 raise RuntimeError("Tracker.update called before initialize (state is idle)")
             t0 = time.perf_counter()
             frame = validate_frame(frame)
+            if frame.shape[:2] != self._frame_size:  # the boxes are in the first frame's pixels
+                (h, w), (h0, w0) = frame.shape[:2], self._frame_size
+                raise ValueError(f"frame is {w}x{h}, but the track started on {w0}x{h0}: initialize again")
             cfg = self._config
             scan = self._scan_for(frame) if self._monitor.state is TrackState.REDETECTING else None
             candidate = None if scan is None else scan.candidate
@@ -225,23 +231,24 @@ class Tracker:
         here, a node pays for both while loading, not with a latency spike and an RSS step at its first loss
         (+43 MiB, 11 %, before; docs/measurements.md). The prompt is kept. Raises RuntimeError while tracking.
         """
-        if self.state is not TrackState.IDLE:
-            raise RuntimeError(f"Tracker.warm_up needs the idle state, not {self.state.value}")
-        size = self._model.config.search_size
-        dark = np.zeros((size, size, 3), np.uint8)
-        bright = np.random.default_rng(0).integers(0, 256, (size, size, 3), np.uint8)
-        box = (size / 2 - 16, size / 2 - 16, 32.0, 32.0)
-        self.initialize(bright, box)
-        try:
-            with self._lock, torch.inference_mode():
-                cfg = self._config
-                lost = [box] * lost_batch(cfg.redetect_windows, cfg.redetect_crops)
-                # the enhancer off, then on (as initialize's templates: no dark pass when it never runs)
-                for frame in (bright, dark) if cfg.enhance_mode is not EnhanceMode.NEVER else (bright,):
-                    self._search(frame, [box], cfg.search_factor, self._window(self._model.config.feat_size))
-                    self._search(frame, lost, cfg.lost_search_factor, None)
-        finally:
-            self.reset()
+        with self._lock:  # throughout: a track another thread started in between would be reset below
+            if self.state is not TrackState.IDLE:
+                raise RuntimeError(f"Tracker.warm_up needs the idle state, not {self.state.value}")
+            size = self._model.config.search_size
+            dark = np.zeros((size, size, 3), np.uint8)
+            bright = np.random.default_rng(0).integers(0, 256, (size, size, 3), np.uint8)
+            box = (size / 2 - 16, size / 2 - 16, 32.0, 32.0)
+            self.initialize(bright, box)
+            try:
+                with torch.inference_mode():
+                    cfg = self._config
+                    lost = [box] * lost_batch(cfg.redetect_windows, cfg.redetect_crops)
+                    # the enhancer off, then on (as initialize's templates: no dark pass when it never runs)
+                    for frame in (bright, dark) if cfg.enhance_mode is not EnhanceMode.NEVER else (bright,):
+                        self._search(frame, [box], cfg.search_factor, self._window(self._model.config.feat_size))
+                        self._search(frame, lost, cfg.lost_search_factor, None)
+            finally:
+                self.reset()
 
     def reset(self) -> None:
         """Back to ``idle``: template and boxes dropped; the prompt is kept for the next start."""
