@@ -1,10 +1,11 @@
 """Measures camera-sized Image transport between two processes, with and without params/fastdds.xml.
 
 WHY: a 640x512 rgb8 frame (983 KB) does not fit Fast DDS's default 512 KiB shared-memory segment; this
-shows what the shipped profile changes (latency, frames lost) on the machine it runs on.
+shows what the shipped profile changes (latency, frames lost) on the machine it runs on, and in which of the
+two processes it has to be (the camera's, the subscriber's, both).
 
-    .venv/bin/python benchmarks/dds_image_bench.py            # both configurations, one table
-    .venv/bin/python benchmarks/dds_image_bench.py --qos reliable --frames 300 --rate 60
+    .venv/bin/python benchmarks/dds_image_bench.py            # every placement of the profile, one table
+    .venv/bin/python benchmarks/dds_image_bench.py --qos reliable --frames 300 --rate 60 --size 1280x720
 
 Each configuration runs in fresh processes (the profile is read once, at DDS start-up), on loopback and a
 random ROS domain.
@@ -23,7 +24,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PROFILE = REPO / "params" / "fastdds.xml"
 TOPIC = "/dds_bench/image"
-WIDTH, HEIGHT = 640, 512
+PLACEMENTS = {"neither": (False, False), "both": (True, True), "publisher only": (False, True),
+              "subscriber only": (True, False)}
+"""Where the profile is: (in the subscriber's process, in the publisher's)."""
 
 
 def _qos(kind: str):
@@ -33,7 +36,7 @@ def _qos(kind: str):
     return QoSProfile(depth=5, reliability=reliability)
 
 
-def publish(frames: int, rate: float, qos: str) -> None:
+def publish(frames: int, rate: float, qos: str, width: int, height: int) -> None:
     """Child side: waits for the subscriber, then sends `frames` images stamped with wall time in ns."""
     import rclpy
     from sensor_msgs.msg import Image
@@ -47,8 +50,8 @@ def publish(frames: int, rate: float, qos: str) -> None:
             raise SystemExit("publisher: no subscriber matched within 10 s")
         time.sleep(0.05)
     time.sleep(0.5)  # let the reader's side of the match settle before the first frame
-    msg = Image(height=HEIGHT, width=WIDTH, encoding="rgb8", step=WIDTH * 3)
-    msg.data = bytes(WIDTH * HEIGHT * 3)
+    msg = Image(height=height, width=width, encoding="rgb8", step=width * 3)
+    msg.data = bytes(width * height * 3)
     period = 1.0 / rate
     next_t = time.monotonic()
     for i in range(frames):
@@ -63,7 +66,7 @@ def publish(frames: int, rate: float, qos: str) -> None:
     rclpy.shutdown()
 
 
-def subscribe(frames: int, rate: float, qos: str) -> dict:
+def subscribe(frames: int, rate: float, qos: str, size: str, publisher_profile: str) -> dict:
     """Parent side of one configuration: starts the publisher child and collects per-frame latency."""
     import rclpy
     from sensor_msgs.msg import Image
@@ -77,8 +80,12 @@ def subscribe(frames: int, rate: float, qos: str) -> dict:
         latencies_ms.append((time.time_ns() - sent) / 1e6)
 
     node.create_subscription(Image, TOPIC, on_image, _qos(qos))
+    env = dict(os.environ)
+    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+    if publisher_profile:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = publisher_profile
     child = subprocess.Popen([sys.executable, __file__, "--role", "publisher", "--frames", str(frames),
-                              "--rate", str(rate), "--qos", qos])
+                              "--rate", str(rate), "--qos", qos, "--size", size], env=env)
     while child.poll() is None:
         rclpy.spin_once(node, timeout_sec=0.05)
     for _ in range(20):
@@ -91,6 +98,7 @@ def subscribe(frames: int, rate: float, qos: str) -> dict:
     n = len(latencies_ms)
     return {
         "profile": os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "(Fast DDS defaults)"),
+        "publisher_profile": publisher_profile or "(Fast DDS defaults)",
         "qos": qos, "rate_hz": rate, "sent": frames, "received": n,
         "lost_pct": round(100.0 * (frames - n) / frames, 1),
         "latency_ms_mean": round(sum(latencies_ms) / n, 2) if n else None,
@@ -99,15 +107,16 @@ def subscribe(frames: int, rate: float, qos: str) -> dict:
     }
 
 
-def run_configuration(profile: Path | None, args: argparse.Namespace) -> dict:
-    """Runs one subscriber+publisher pair in fresh processes with or without the profile."""
+def run_configuration(in_subscriber: bool, in_publisher: bool, args: argparse.Namespace) -> dict:
+    """Runs one subscriber+publisher pair in fresh processes, the profile in those of the two asked for."""
     env = dict(os.environ)
     env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    if profile is not None:
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+    if in_subscriber:
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
     env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 101))
     out = subprocess.run([sys.executable, __file__, "--role", "subscriber", "--frames", str(args.frames),
-                          "--rate", str(args.rate), "--qos", args.qos],
+                          "--rate", str(args.rate), "--qos", args.qos, "--size", args.size,
+                          "--publisher-profile", str(PROFILE) if in_publisher else ""],
                          env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -117,23 +126,25 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=150)
     parser.add_argument("--rate", type=float, default=30.0, help="frames per second")
     parser.add_argument("--qos", choices=("best_effort", "reliable"), default="best_effort")
+    parser.add_argument("--size", default="640x512", help="WIDTHxHEIGHT of the rgb8 frames (default 640x512)")
     parser.add_argument("--role", choices=("compare", "subscriber", "publisher"), default="compare",
                         help=argparse.SUPPRESS)
+    parser.add_argument("--publisher-profile", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    width, height = (int(v) for v in args.size.lower().split("x"))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 101)))
     os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
     if args.role == "publisher":
-        publish(args.frames, args.rate, args.qos)
+        publish(args.frames, args.rate, args.qos, width, height)
     elif args.role == "subscriber":
-        print(json.dumps(subscribe(args.frames, args.rate, args.qos)))
+        print(json.dumps(subscribe(args.frames, args.rate, args.qos, args.size, args.publisher_profile)))
     else:
-        print(f"{WIDTH}x{HEIGHT} rgb8 Image ({WIDTH * HEIGHT * 3} B), {args.frames} frames at {args.rate:g} Hz, "
-              f"{args.qos}, two processes on loopback")
-        for profile in (None, PROFILE):
-            r = run_configuration(profile, args)
-            name = "params/fastdds.xml" if profile else "Fast DDS defaults"
-            print(f"  {name:20s} received {r['received']}/{r['sent']} (lost {r['lost_pct']} %), latency ms "
+        print(f"{width}x{height} rgb8 Image ({width * height * 3} B), {args.frames} frames at {args.rate:g} Hz, "
+              f"{args.qos}, two processes on loopback; params/fastdds.xml in the process(es) named")
+        for name, (in_subscriber, in_publisher) in PLACEMENTS.items():
+            r = run_configuration(in_subscriber, in_publisher, args)
+            print(f"  {name:16s} received {r['received']}/{r['sent']} (lost {r['lost_pct']} %), latency ms "
                   f"mean {r['latency_ms_mean']} p50 {r['latency_ms_p50']} p95 {r['latency_ms_p95']}")
 
 

@@ -3,7 +3,7 @@
 # Every value is validated at start and on `ros2 param set`; a bad value is rejected with the reason.
 # The names, defaults and accepted values are those of mambatrack_ros/tracking/options.py (the tracker's) and
 # mambatrack_ros/node/params.py (the node's own); test/test_options.py checks this file against them.
-mambatrack:
+/**:  # every node this file is given to, in any namespace (a key 'mambatrack:' matches /mambatrack only)
   ros__parameters:
     # Model
     checkpoint: tiny            # preset name (mambatrack_ros/weights/<name>.pt) or a path to a .pt file

@@ -24,7 +24,7 @@ CHANGED = {"checkpoint": "paper", "preset": "paper", "device": "cpu", "runtime":
 
 def _yaml_lines() -> dict[str, tuple[object, str]]:
     """name -> (value, comment) of every parameter line of the file."""
-    values = yaml.safe_load(YAML.read_text())["mambatrack"]["ros__parameters"]
+    values = yaml.safe_load(YAML.read_text())["/**"]["ros__parameters"]
     comments = {}
     for line in YAML.read_text().splitlines():
         key, sep, rest = line.strip().partition(":")

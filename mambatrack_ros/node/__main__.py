@@ -122,7 +122,7 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
 
         # ValueError: a parameter; RuntimeError: CheckpointError or CUDA absent. Their text says it all.
         detail = "" if isinstance(err, (ValueError, RuntimeError)) else "\n" + traceback.format_exc()
-        rclpy.logging.get_logger("mambatrack").fatal(f"cannot start: {type(err).__name__}: {err}{detail}")
+        _logger(node).fatal(f"cannot start: {type(err).__name__}: {err}{detail}")
         _teardown(node, None)
         return 1
     stop.defer()
@@ -136,9 +136,19 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
         if node.finalized.is_set():
             executor.spin_once(timeout_sec=LINGER_S)
     finally:
+        logger = _logger(node)
         _teardown(node, executor)
-    rclpy.logging.get_logger("mambatrack").info("mambatrack stopped")
+    logger.info("mambatrack stopped")
     return 0
+
+
+def _logger(node):
+    """The node's logger, which names its namespace (``uav1.mambatrack``), so two drones' trackers sharing a
+    console can be told apart; the bare name before the node exists.
+    """
+    import rclpy.logging
+
+    return node.get_logger() if node is not None else rclpy.logging.get_logger("mambatrack")
 
 
 def _teardown(node, executor) -> None:

@@ -116,6 +116,7 @@ class MambaTrackNode(LifecycleNode):
         self._forget_track()
         self._threads = 0
         self._tracks_before = 0
+        self._namesakes = False  # another node has this one's name and namespace
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.finalized = threading.Event()
         """Set by the shutdown transition: the process may exit."""
@@ -290,6 +291,20 @@ class MambaTrackNode(LifecycleNode):
             self._image_subs.append(self.create_subscription(CompressedImage, "image/compressed",
                                                              self._on_compressed, qos, raw=True))
 
+    def _warn_of_namesakes(self) -> None:
+        """Another node of this name and namespace shares every topic and service with this one, so the two answer
+        each other's cameras and resets, and nothing in ROS says so. Checked at each diagnostics tick (nodes
+        appear at any time); warned once each time one appears.
+        """
+        mine = (self.get_name(), self.get_namespace())
+        namesakes = self.get_node_names_and_namespaces().count(mine) > 1
+        if namesakes and not self._namesakes:
+            self.get_logger().warning(
+                f"another node is named {self.get_fully_qualified_name()}: the two share their topics and services, "
+                "so their detections and diagnostics mix; give each its own namespace (-r __ns:=/uavN) or name "
+                "(-r __node:=NAME)")
+        self._namesakes = namesakes
+
     def _start_diagnostics_timer(self) -> None:
         if self._diag_timer is not None:
             self.destroy_timer(self._diag_timer)
@@ -384,6 +399,7 @@ class MambaTrackNode(LifecycleNode):
         return SetParametersResult(successful=True)
 
     def _publish_diagnostics(self) -> None:
+        self._warn_of_namesakes()
         window = self._stats.snapshot()
         lat = sorted(window.latencies_ms)
         state = self._last_state
