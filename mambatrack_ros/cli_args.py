@@ -2,7 +2,7 @@
 
 argparse prints an ArgumentTypeError's own words, and for a ValueError only "invalid <type> value: '...'", so every
 parser with something to say about a bad value goes through `argument_type`, and every number is checked by
-`int_range` or `number_range` with words that say what is accepted.
+`int_range`, `number_range` or `checked` with words that say what is accepted.
 """
 from __future__ import annotations
 
@@ -33,13 +33,14 @@ def in_range(value: float, *, positive: bool) -> bool:
     return math.isfinite(value) and (value > 0 if positive else value >= 0)
 
 
-def _checked(convert: Callable[[str], T], accepted: Callable[[T], bool], words: str, name: str) -> Callable[[str], T]:
+def checked(convert: Callable[[str], T], accepted: Callable[[T], bool], words: str, name: str) -> Callable[[str], T]:
+    """An argparse type: ``convert`` the text, keep it if ``accepted``; else "expected <words>, got '<text>'"."""
     def parse(text: str) -> T:
         try:
             value = convert(text)
         except ValueError:
-            raise ValueError(f"expected {words}, got {text!r}") from None
-        if not accepted(value):
+            value = None
+        if value is None or not accepted(value):
             raise ValueError(f"expected {words}, got {text!r}")
         return value
 
@@ -49,14 +50,14 @@ def _checked(convert: Callable[[str], T], accepted: Callable[[T], bool], words: 
 def int_range(low: int, high: int | None = None) -> Callable[[str], int]:
     """An integer in [low, high] (no upper bound when None): a count, a size."""
     words = f"an integer >= {low}" if high is None else f"an integer from {low} to {high}"
-    return _checked(int, lambda v: v >= low and (high is None or v <= high), words, "integer")
+    return checked(int, lambda v: v >= low and (high is None or v <= high), words, "integer")
 
 
 def number_range(low: float, high: float = math.inf, *, low_open: bool = False) -> Callable[[str], float]:
     """A finite number in [low, high] (``low_open``: above ``low``): a rate, a duration, a probability."""
     words = ("a finite number " + (f"{'>' if low_open else '>='} {low:g}" if high == math.inf
                                    else f"in {'(' if low_open else '['}{low:g}, {high:g}]"))
-    return _checked(float, lambda v: math.isfinite(v) and (v > low if low_open else v >= low) and v <= high,
+    return checked(float, lambda v: math.isfinite(v) and (v > low if low_open else v >= low) and v <= high,
                     words, "number")
 
 

@@ -6,7 +6,6 @@ a replay delivers them first), images at the frame rate, and ground truth with i
 """
 from __future__ import annotations
 
-import math
 import shutil
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -15,6 +14,7 @@ import numpy as np
 
 from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.io import BagWriter
+from mambatrack_ros.cli_args import in_range
 from mambatrack_ros.types import Box
 from msg_adapters import box_to_roi, make_header, make_string, rgb_to_compressed, rgb_to_image
 from msg_adapters.detections import make_detection
@@ -42,7 +42,7 @@ def write_tracking_bag(path: str | Path, frames: Iterable[np.ndarray], fps: floa
     ``init_box`` defaults to the first ground-truth row; ``groundtruth`` is [N, 4] xywh (rows that are not
     a visible target are left out). With ``compressed``, images are JPEG on /camera/image/compressed.
     """
-    if not (math.isfinite(fps) and fps > 0):
+    if not in_range(fps, positive=True):
         raise ValueError(f"fps={fps!r}: must be a finite number > 0")
     gt = None if groundtruth is None else np.asarray(groundtruth, np.float64)
     if init_box is None and gt is not None and len(gt) and valid_box(gt[0]):

@@ -31,7 +31,7 @@ from mambatrack_ros.bag import topics as T
 from mambatrack_ros.bag.convert import convert_synthetic
 from mambatrack_ros.bag.io import BagError, BagReader
 from mambatrack_ros.bag.progress import Progress
-from mambatrack_ros.cli_args import positive_float, positive_int
+from mambatrack_ros.cli_args import checked, positive_float
 from mambatrack_ros.demo.child import LoggedChild
 from mambatrack_ros.demo.contact_sheet import SheetFrame, contact_sheet, save_png, write_video
 from mambatrack_ros.evaluation.metrics import score
@@ -250,12 +250,8 @@ def summary_lines(figures: dict, checkpoint: str, fps: float, rate: float, promp
     return lines
 
 
-def _frames(text: str) -> int:
-    """The first frame is the given box, scored perfect by construction: a score needs a second frame."""
-    frames = positive_int(text)
-    if frames < 2:
-        raise argparse.ArgumentTypeError(f"expected at least 2 frames (the first is the start box), got {text!r}")
-    return frames
+_FRAMES = checked(int, lambda v: v >= 2, "at least 2 frames (the first is the start box)", "frames")
+"""The first frame is the given box, scored perfect by construction: a score needs a second frame."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -263,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mambatrack-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
     p.add_argument("--seed", type=int, default=7, help="which synthetic flight (default 7)")
-    p.add_argument("--frames", type=_frames, default=100, help="frames of the flight, at least 2 (default 100)")
+    p.add_argument("--frames", type=_FRAMES, default=100, help="frames of the flight, at least 2 (default 100)")
     p.add_argument("--fps", type=positive_float, default=10.0, help="camera rate of the flight (default 10)")
     p.add_argument("--target", choices=("vehicle", "person", "random"), default="vehicle")
     p.add_argument("--width", type=int, default=d.width)

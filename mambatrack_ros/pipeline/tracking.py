@@ -55,7 +55,6 @@ class TrackingPipeline:
         (`msg_adapters.parse_scale_16bit`)."""
         self._pending_box: Box | None = None if initial_box is None else check_box(initial_box, "initial ROI")
         self._serial = tracks_before
-        self._track_size = (0, 0)  # width, height of the frames the track started on
         if prompt:
             self.on_prompt(prompt)
 
@@ -151,14 +150,13 @@ class TrackingPipeline:
                             tuple(round(v, 1) for v in box), frame.shape[1], frame.shape[0])
             else:
                 self._serial += 1
-                self._track_size = (frame.shape[1], frame.shape[0])
                 return self.tracker.initialize(frame, fitted), True
         if self.tracker.state is TrackState.IDLE:
             return None, False
-        if (frame.shape[1], frame.shape[0]) != self._track_size:
+        if (frame.shape[1], frame.shape[0]) != self.tracker.frame_size:
             # The box is in the old image's pixels; scaling it would guess at the new field of view.
             log.warning("image size changed from %dx%d to %dx%d during track %s: the track ends, idle until the next "
-                        "ROI", *self._track_size, frame.shape[1], frame.shape[0], self.track_id)
+                        "ROI", *self.tracker.frame_size, frame.shape[1], frame.shape[0], self.track_id)
             self.tracker.reset()
             return None, False
         return self.tracker.update(frame, want_enhanced=want_enhanced), False

@@ -109,7 +109,7 @@ class Tracker:
         self._start_box: Box | None = None
         self._size_scale = (1.0, 1.0)  # the first frame's width and height correction (size_calibration)
         self._warned_non_finite = False
-        self._frame_size: tuple[int, ...] = (0, 0)  # height, width of the frame the track started on
+        self._frame_size: tuple[int, int] | None = None
 
     # --- public API -------------------------------------------------------------------------------------
 
@@ -132,6 +132,13 @@ class Tracker:
     @property
     def prompt(self) -> str:
         return self._prompt
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) of the frames this track takes, its first frame's (its boxes are in those pixels);
+        None while idle.
+        """
+        return self._frame_size
 
     def initialize(self, frame: np.ndarray, box: Box, prompt: str | None = None) -> TrackResult:
         """Start (or restart) on ``box`` in ``frame``. ``prompt=None`` keeps the current prompt, ``""`` clears it.
@@ -157,7 +164,7 @@ class Tracker:
             self._size_scale = self._calibration(frame, box) if cfg.size_calibration > 0 else (1.0, 1.0)
             done = time.perf_counter()
             self._box = self._confident_box = self._start_box = self._confident_reported = box
-            self._frame_size = frame.shape[:2]
+            self._frame_size = (frame.shape[1], frame.shape[0])
             self._scan = None
             self._warned_non_finite = False
             self._monitor.start()
@@ -179,9 +186,9 @@ class Tracker:
                 raise RuntimeError("Tracker.update called before initialize (state is idle)")
             t0 = time.perf_counter()
             frame = validate_frame(frame)
-            if frame.shape[:2] != self._frame_size:  # the boxes are in the first frame's pixels
-                (h, w), (h0, w0) = frame.shape[:2], self._frame_size
-                raise ValueError(f"frame is {w}x{h}, but the track started on {w0}x{h0}: initialize again")
+            if (frame.shape[1], frame.shape[0]) != self._frame_size:  # the boxes are in the first frame's pixels
+                raise ValueError("frame is {}x{}, but the track started on {}x{}: initialize again".format(
+                    frame.shape[1], frame.shape[0], *self._frame_size))
             cfg = self._config
             scan = self._scan_for(frame) if self._monitor.state is TrackState.REDETECTING else None
             candidate = None if scan is None else scan.candidate
@@ -258,6 +265,7 @@ class Tracker:
             self._template_crop = None
             self._templates = {}
             self._box = self._confident_box = self._start_box = None
+            self._frame_size = None
 
     def reconfigure(self, config: TrackerConfig) -> None:
         """Apply a new configuration without losing the track where possible.

@@ -18,6 +18,7 @@ from torch import nn
 
 from mambatrack_ros.cli_args import (
     argument_type,
+    checked,
     int_range,
     non_negative_float,
     number_range,
@@ -51,19 +52,6 @@ log = logging.getLogger("mambatrack_ros.training")
 MAX_CROP = 2048  # stage-1 crop side; a batch of larger ones would not fit in memory
 
 
-def _frame_count(text: str) -> int:
-    """0 (all) or at least 2, as mambatrack-eval's --max-frames: frame 1 is the given box, so alone it scores
-    the start box, not the tracker.
-    """
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if value < 0 or value == 1:
-        raise ValueError(f"expected 0 (all frames) or an integer >= 2 (frame 1 is the given start box), got {text!r}")
-    return value
-
-
 def _seed_range(text: str) -> list[int]:
     """FIRST:END (END excluded, above FIRST) or one SEED."""
     first, colon, end = text.partition(":")
@@ -77,7 +65,9 @@ def _seed_range(text: str) -> list[int]:
 
 
 count = int_range(0)  # 0 = off, all or the default, as documented
-frame_count = argument_type(_frame_count, "frame count")
+# 0 (all) or at least 2, as mambatrack-eval's --max-frames: frame 1 is the given box, so alone it scores the start box
+frame_count = checked(int, lambda v: v == 0 or v >= 2,
+                      "0 (all frames) or an integer >= 2 (frame 1 is the given start box)", "frame count")
 probability = number_range(0.0, 1.0)
 crop_side = int_range(16, MAX_CROP)  # the crop drawn is at least 16 pixels; a batch of larger ones would not fit
 seed_range = argument_type(_seed_range, "seed range")

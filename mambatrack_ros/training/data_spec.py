@@ -13,6 +13,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from mambatrack_ros.cli_args import in_range
 from mambatrack_ros.datasets.sequences import Sequence, load_dataset, load_sequence
 from mambatrack_ros.datasets.training_sets import (
     IMAGE_SUFFIXES,
@@ -50,7 +51,7 @@ def _weight(text: str, weight: str) -> float:
         value = float(weight)
     except ValueError:
         value = math.nan
-    if not (math.isfinite(value) and value > 0):
+    if not in_range(value, positive=True):
         raise ValueError(f"--data {text!r}: weight {weight!r} is not a number > 0")
     return value
 
