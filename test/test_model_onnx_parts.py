@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import sys
 
 import pytest
@@ -173,13 +174,16 @@ def test_exported_graphs_are_kept_and_reused_for_the_same_weights(monkeypatch, t
     assert exported[len(swapped):] == ["Sequential"]
 
 
-def test_the_install_step_leaves_nothing_for_a_tracker_to_export(monkeypatch, tmp_path, capsys) -> None:
+def test_the_install_step_leaves_nothing_for_a_tracker_to_export(monkeypatch, tmp_path) -> None:
     monkeypatch.setenv(onnx_cache.CACHE_ENV, str(tmp_path))
-    assert onnx_parts.main(["tiny"]) == 0  # what make venv runs for the shipped weights
+    # what make venv runs for the shipped weights, as it runs it: its classes are then __main__'s
+    done = subprocess.run([sys.executable, "-m", "mambatrack_ros.model.onnx_parts", "tiny"], capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert done.returncode == 0, done.stderr[-2000:]
     # the fused path (Vim layers and CMM, with the ban aid), stem, the head's score / offset / size towers, the box
     # branch (box: center+ban) and the enhancer
     assert len(list((tmp_path / "onnx").glob("*.onnx"))) == 7
-    assert f"7 graphs of 'tiny' in {tmp_path / 'onnx'}" in capsys.readouterr().out
+    assert f"7 graphs of 'tiny' in {tmp_path / 'onnx'}" in done.stdout
     exported = _count_exports(monkeypatch)
     tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))  # as the node loads it
     assert exported == [] and isinstance(tracker.model.backbone.stem, OnnxPart)

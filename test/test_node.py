@@ -5,6 +5,7 @@ the last one stops it with SIGINT.
 """
 from __future__ import annotations
 
+import re
 import statistics
 import time
 
@@ -313,6 +314,21 @@ def test_bad_command_warns_and_tracking_continues(harness, case, pattern):
     harness.proc.wait_for_log(pattern, timeout=30, start=mark)
     (track,) = detections_to_tracks(out if case != "roi outside the image" else harness.tracking())
     assert track.track_id == track_id and track.class_id == PROMPT
+
+
+def test_a_publisher_cycling_prompts_gets_a_log_line_per_prompt_not_per_change(harness):
+    harness.start()
+    mark = harness.proc.mark()
+    for i in range(20):  # 20 changes, each taken by the idle worker on its own
+        harness.prompt_pub.publish(make_string("red car" if i % 2 == 0 else "blue truck"))
+        time.sleep(0.05)
+    harness.diagnostics.clear()
+    harness.status(lambda s: s.values.get("prompt") == "blue truck")  # the last one is in force
+    assert len(re.findall(r"prompt set: '(red car|blue truck)'", harness.proc.log_text(mark))) == 2
+    harness.prompt_pub.publish(make_string(PROMPT))
+    harness.status(lambda s: s.values.get("prompt") == PROMPT)
+    (track,) = detections_to_tracks(harness.tracking())
+    assert track.class_id == PROMPT
 
 
 def test_parameters_are_validated_and_applied_at_run_time(harness):

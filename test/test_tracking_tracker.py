@@ -254,6 +254,26 @@ def test_reconfigure_keeps_the_track_and_rejects_a_missing_checkpoint(model):
     assert tracker.config.checkpoint == "tiny" and tracker.config.lost_frames == 9
 
 
+def test_a_config_that_is_not_a_tracker_config_is_named(model):
+    tracker = make_tracker(model)
+    tracker.initialize(scene(120), BOX)
+    for wrong in (None, {"score_threshold": 0.5}):
+        with pytest.raises(TypeError, match="expected a TrackerConfig, got"):
+            tracker.reconfigure(wrong)
+    assert tracker.state is TrackState.TRACKING and tracker.config.score_threshold == 0.3
+    with pytest.raises(TypeError, match="from_dict"):
+        Tracker({"device": "cpu"}, model=model)
+
+
+@pytest.mark.parametrize("prompt", ["red\tboat", "red\x1b[31mboat", "boat\nsecond line"])
+def test_a_prompt_with_control_characters_is_refused_and_the_old_one_kept(model, prompt):
+    tracker = make_tracker(model)
+    tracker.initialize(scene(120), BOX, prompt="kayak")
+    with pytest.raises(ValueError, match="control characters"):
+        tracker.set_prompt(prompt)
+    assert tracker.prompt == "kayak"
+
+
 def test_non_finite_network_output_counts_as_a_miss_at_the_previous_box(model, caplog):
     broken = copy.deepcopy(model)
     with torch.no_grad():

@@ -222,7 +222,7 @@ def test_resume_with_other_options_is_refused_naming_each(tmp_path):
     assert read_checkpoint(run(cadence, tracker_stage(), resume=str(first)))["training"]["step"] == 2
 
 
-def test_last_pt_is_saved_before_the_final_validation_and_again_with_its_scores(tmp_path):
+def test_last_pt_is_saved_before_each_validation_and_again_with_the_final_scores(tmp_path):
     def build(validate):
         def stage(resumed, d: Dist) -> Stage:
             m = resumed if resumed is not None else small_model()
@@ -235,6 +235,9 @@ def test_last_pt_is_saved_before_the_final_validation_and_again_with_its_scores(
     with pytest.raises(RuntimeError, match="validation broke"):
         run(_cfg(tmp_path, 2, "broken"), build(broken))
     assert read_checkpoint(tmp_path / "broken" / "last.pt")["training"]["step"] == 2, "the training is kept"
+    with pytest.raises(RuntimeError, match="validation broke"):  # mid-run, with no periodic save due
+        run(dataclasses.replace(_cfg(tmp_path, 4, "mid"), val_every=3), build(broken))
+    assert read_checkpoint(tmp_path / "mid" / "last.pt")["training"]["step"] == 3, "the training is kept"
     last = read_checkpoint(run(_cfg(tmp_path, 2), build(lambda m: {"auc": 0.5})))["training"]
     assert last["history"]["val"] == [{"step": 2, "auc": 0.5}] and last["best"] == 0.5
 

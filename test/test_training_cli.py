@@ -136,3 +136,12 @@ def test_a_teacher_that_is_not_our_checkpoint_is_named_as_such(tmp_path):
         OutputDistillation(foreign, torch.device("cpu"))
     assert str(err.value) == (f"--teacher {foreign}: not a mambatrack_ros checkpoint; it takes a tracker "
                               "checkpoint such as the shipped tiny.pt")
+
+
+def test_two_validation_sets_of_one_folder_name_are_refused_before_the_data_loads(tmp_path, capsys):
+    """Their scores would be filed under one name in the history and best.pt chosen on a mix of both."""
+    a, b = (_write_sequence(tmp_path / side / "seq", moving_box_clip()) for side in ("a", "b"))
+    err = error_of(["tracker", "--out", str(tmp_path / "run"), "--data", f"seq={a}", "--val", str(a),
+                    "--val", str(b)], capsys)
+    assert "mambatrack-train: error: tracker: two validation sets share a folder name" in err
+    assert not (tmp_path / "run").exists()

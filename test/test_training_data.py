@@ -182,12 +182,13 @@ def test_enhancer_feature_term_trains_the_enhancer_only_and_keeps_the_stem_stati
     assert set(EnhancerObjective(model)(batch)[1]) == {"l1"}  # weight 0: stage 1 as before
 
 
-def test_enhancer_feature_term_without_a_tracker_to_read_is_refused(tmp_path):
+def test_enhancer_feature_term_without_a_tracker_to_read_is_a_usage_error(tmp_path, capsys):
     from mambatrack_ros.training.cli import main
 
     cv2.imwrite(str(tmp_path / "0001.jpg"), np.full((64, 64, 3), 90, np.uint8))
-    with pytest.raises(SystemExit, match="--feature-weight needs --init"):
-        main(["enhancer", "--out", str(tmp_path / "run"), "--feature-weight", "1", "--data", f"day={tmp_path}"])
+    argv = ["enhancer", "--out", str(tmp_path / "run"), "--feature-weight", "1", "--data", f"day={tmp_path}"]
+    assert main(argv) == 2
+    assert "mambatrack-train: error: enhancer: --feature-weight needs --init" in capsys.readouterr().err
 
 
 def test_enhancer_refuses_a_data_weight_it_would_ignore(tmp_path, capsys):

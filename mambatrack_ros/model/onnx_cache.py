@@ -16,6 +16,7 @@ import functools
 import hashlib
 import logging
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -52,8 +53,8 @@ def graph_key(module: nn.Module, examples: tuple[Tensor, ...], name: str) -> str
     """A digest of everything ``torch.onnx.export`` reads to make ``module``'s graph."""
     digest = hashlib.sha256()
     cls = type(module)
-    for text in (name, f"{cls.__module__}.{cls.__qualname__}", repr(module), torch.__version__, _source_digest(),
-                 repr([tuple(x.shape) for x in examples])):
+    for text in (name, f"{_importable_name(cls.__module__)}.{cls.__qualname__}", repr(module), torch.__version__,
+                 _source_digest(), repr([tuple(x.shape) for x in examples])):
         digest.update(text.encode())
         digest.update(b"\0")
     for key, value in module.state_dict().items():
@@ -61,6 +62,14 @@ def graph_key(module: nn.Module, examples: tuple[Tensor, ...], name: str) -> str
         digest.update(f"{key}:{value.dtype}:{tuple(value.shape)}".encode())
         digest.update(value.view(-1).view(torch.uint8).numpy().tobytes() if value.numel() else b"")
     return digest.hexdigest()[:32]
+
+
+def _importable_name(module: str) -> str:
+    """The name a module run by ``python -m`` (as ``__main__``: the install step) has when imported, so that the
+    graphs it stores are the ones a node looks up.
+    """
+    spec = getattr(sys.modules.get(module), "__spec__", None) if module == "__main__" else None
+    return spec.name if spec is not None else module
 
 
 def load(key: str) -> bytes | None:

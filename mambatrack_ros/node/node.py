@@ -314,9 +314,18 @@ class MambaTrackNode(LifecycleNode):
     # --- executor side --------------------------------------------------------------------------------------
 
     def _warn(self, text: str) -> None:
+        line = self._throttled(text)
+        if line is not None:
+            self.get_logger().warning(line)
+
+    def _throttled(self, text: str) -> str | None:
+        """The line to log now, with the count of repeats held back, or None to stay quiet. Each caller logs
+        it itself: rclpy refuses one call site logging at two severities.
+        """
         suppressed = self._throttle.check(text)
-        if suppressed is not None:
-            self.get_logger().warning(text + (f" (repeated {suppressed} more times)" if suppressed else ""))
+        if suppressed is None:
+            return None
+        return text + (f" (repeated {suppressed} more times)" if suppressed else "")
 
     def _on_image(self, raw: bytes) -> None:
         self._post(raw, image_from_cdr)
@@ -471,7 +480,10 @@ class MambaTrackNode(LifecycleNode):
             self._pipeline.reset()
             self._forget_track()
         if work.prompt is not None and self._pipeline.on_prompt(work.prompt):
-            self.get_logger().info(f"prompt set: {self._pipeline.prompt!r}")
+            # throttled: a publisher cycling prompts would fill the console; /diagnostics shows the current one
+            line = self._throttled(f"prompt set: {self._pipeline.prompt!r}")
+            if line is not None:
+                self.get_logger().info(line)
         if work.roi is not None:
             self._pipeline.on_roi(work.roi)
 

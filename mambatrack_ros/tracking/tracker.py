@@ -82,6 +82,14 @@ class TrackResult:
     """The width and height factors ``size_calibration`` found at this track's start and applies to ``box``."""
 
 
+def _checked_config(config: object) -> TrackerConfig:
+    """A mapping or None here would fail later with an AttributeError deep inside; name the mistake instead."""
+    if not isinstance(config, TrackerConfig):
+        raise TypeError(f"expected a TrackerConfig, got {type(config).__name__} (TrackerConfig.from_dict builds "
+                        "one from a mapping)")
+    return config
+
+
 class Tracker:
     """MambaTrack single-object tracker. Thread-safe: every public method holds one lock.
 
@@ -91,7 +99,7 @@ class Tracker:
 
     def __init__(self, config: TrackerConfig | None = None, model: torch.nn.Module | None = None) -> None:
         self._lock = threading.RLock()
-        self._config = config if config is not None else TrackerConfig()
+        self._config = _checked_config(config if config is not None else TrackerConfig())
         self._device = resolve_device(self._config.device)
         self._model = self._prepare_model(self._config, model)
         self._monitor = LostMonitor(self._config.score_threshold, self._config.lost_frames,
@@ -274,6 +282,7 @@ class Tracker:
         A new checkpoint, preset, device or runtime loads or moves the network, then rebuilds the template
         features and the language feature for it. A checkpoint that fails to load changes nothing.
         """
+        config = _checked_config(config)
         with self._lock:  # loading and moving stay outside inference mode: a model injected for training
             old = self._config  # must keep ordinary (trainable) parameters
             device = resolve_device(config.device)
@@ -318,6 +327,8 @@ class Tracker:
         if not isinstance(prompt, str):
             raise ValueError(f"prompt must be a string, got {type(prompt).__name__}")
         prompt = prompt.strip()
+        if not prompt.isprintable():  # a tab, newline or escape is a caller's bug, not words the tokenizer knows
+            raise ValueError(f"prompt contains control characters: {prompt!r}")
         if prompt == self._prompt:
             return
         self._text_feat = self._encode(prompt)

@@ -270,13 +270,12 @@ def _resume_from(args: argparse.Namespace) -> str:
 def enhancer_stage(cfg: TrainConfig):
     specs = [data_spec.parse_spec(s, data_spec.ENHANCER_KINDS) for s in cfg.data]
     if not specs:
-        raise SystemExit("mambatrack-train enhancer: give at least one --data day=PATH or --data lol=PATH")
+        raise ValueError("enhancer: give at least one --data day=PATH or --data lol=PATH")
     weighted = [text for text, spec in zip(cfg.data, specs) if spec.weight != 1.0]
     if weighted:  # every image of every source is drawn alike: a weight would be ignored
         raise ValueError(f"--data {weighted[0]!r}: the enhancer draws all its images alike and takes no :WEIGHT")
     if cfg.feature_weight > 0 and not cfg.init:
-        raise SystemExit("mambatrack-train enhancer: --feature-weight needs --init, the tracker whose stem reads "
-                         "the crops")
+        raise ValueError("enhancer: --feature-weight needs --init, the tracker whose stem reads the crops")
     train, val = stage1.EnhancerData([], []), stage1.EnhancerData([], [])
     for spec in specs:
         if spec.kind == "day":
@@ -305,11 +304,11 @@ def tracker_stage(cfg: TrainConfig):
 
     specs = [data_spec.parse_spec(s, data_spec.TRACKER_KINDS) for s in cfg.data]
     if not specs:
-        raise SystemExit("mambatrack-train tracker: give at least one --data KIND[=PATH][:WEIGHT]")
-    sources = [(data_spec.build_tracker_source(s, load_cache), s.weight) for s in specs]
+        raise ValueError("tracker: give at least one --data KIND[=PATH][:WEIGHT]")
     named = [(Path(p).name, p, None) for p in cfg.val] + [(f"{Path(p).name}-dark", p, 0) for p in cfg.val_dark]
-    if len({name for name, _, _ in named}) < len(named):
-        raise SystemExit(f"mambatrack-train tracker: two validation sets share a folder name: {named}")
+    if len({name for name, _, _ in named}) < len(named):  # checked before the slow part: loading the data
+        raise ValueError(f"tracker: two validation sets share a folder name: {named}")
+    sources = [(data_spec.build_tracker_source(s, load_cache), s.weight) for s in specs]
     val_sets = {name: load_val_clips(p, darken_seed=seed)[:cfg.val_seqs or None] for name, p, seed in named}
     val_cfg = TrackerConfig(enhance_mode=cfg.val_enhance)
     pair_cfg = PairConfig(dark_prob=cfg.dark_prob, aspect_jitter=cfg.aspect_jitter)

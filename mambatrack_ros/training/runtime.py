@@ -342,6 +342,8 @@ class _Run:
                 t_log = self._log(window, t_start, t_log)
                 window = {}
             if cfg.val_every and self.step % cfg.val_every == 0 and self.step < cfg.steps:
+                self.save("last.pt")  # first, so that a validation that fails costs no training
+                t_ckpt = time.monotonic()
                 self.validate()
             if time.monotonic() - t_ckpt > cfg.ckpt_every_s:
                 self.save("last.pt")
