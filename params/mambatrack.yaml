@@ -6,7 +6,7 @@
 /**:  # every node this file is given to, in any namespace (a key 'mambatrack:' matches /mambatrack only)
   ros__parameters:
     # Model
-    checkpoint: tiny            # preset name (mambatrack_ros/weights/<name>.pt) or a path to a .pt file
+    checkpoint: tiny            # shipped weights by name (tiny) or a path to a .pt file
     preset: ""                  # when set, the checkpoint must hold this preset (paper | tiny)
     device: auto                # auto (CUDA when present) | cpu | cuda | cuda:N
     runtime: auto               # auto | torch | onnxruntime: what runs the network around its scans on the CPU (auto = onnxruntime when installed)

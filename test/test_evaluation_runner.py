@@ -6,6 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from mambatrack_ros.datasets.sequences import load_dataset
 from mambatrack_ros.evaluation import cli
@@ -55,6 +56,14 @@ def test_tracker_specs_parse_and_name() -> None:
         parse_tracker_spec("mil,fast")
     with pytest.raises(FileNotFoundError, match="NanoTrack folder"):
         check_available(parse_tracker_spec("nano:/nonexistent"))
+
+
+@pytest.mark.parametrize("kind, env", [("nano", "NANOTRACK_DIR"), ("nano3", "NANOTRACK3_DIR")])
+def test_a_nanotrack_spec_without_a_folder_names_its_variable(kind: str, env: str, monkeypatch, tmp_path) -> None:
+    monkeypatch.delenv(env, raising=False)
+    monkeypatch.chdir(tmp_path)  # not the current folder, whatever it holds
+    with pytest.raises(FileNotFoundError, match=f"no NanoTrack folder given and {env} unset: pass {kind}:DIR"):
+        check_available(parse_tracker_spec(kind))
 
 
 def test_contrib_trackers_need_contrib() -> None:
@@ -167,6 +176,19 @@ def test_cli_errors_are_one_line(dataset: Path, tmp_path: Path, capsys: pytest.C
     with pytest.raises(SystemExit):  # argparse's own exit, with the spec parser's words rather than its own
         cli.main(["--dataset", str(dataset), "--tracker", "mambatrack:tiny,enhance=sometimes"])
     assert "enhance must be one of auto, always, never, got 'sometimes'" in capsys.readouterr().err
+
+
+def test_a_missing_or_foreign_checkpoint_is_refused_before_any_tracker_runs(dataset: Path, tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture) -> None:
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"model": {}}, foreign)
+    for checkpoint, reason in (("paper", "no shipped weights named 'paper' (shipped: tiny;"),
+                               (str(foreign), "not a mambatrack_ros checkpoint")):
+        out = tmp_path / f"out_{len(reason)}"
+        assert cli.main(["--dataset", str(dataset), "--tracker", "mil", "--tracker", f"mambatrack:{checkpoint}",
+                         "--out", str(out)]) == 2
+        assert reason in capsys.readouterr().err
+        assert not out.exists(), "MIL, listed first, did not run"
 
 
 @pytest.mark.skipif(not NANO_DIR.is_dir(), reason="NanoTrack ONNX files not in ../shared/data")

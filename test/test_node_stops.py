@@ -1,4 +1,4 @@
-"""SIGINT / SIGTERM at any moment stop the node with rc 0, no traceback, at most one INFO line; bad command
+"""SIGINT / SIGTERM at any moment stop the node with rc 0, no traceback, one INFO line saying so; bad command
 lines get one line and rc 2.
 
 Each run is a real node process (the committed tiny weights, small frames) stopped at one of four moments:
@@ -108,7 +108,9 @@ def test_signals_at_any_moment_stop_cleanly(tmp_path, camera):
         problems = [what for what, bad in (
             (f"rc {rc}", rc != 0), ("a traceback", "Traceback" in log),
             ("an error line", re.search(r"\[(ERROR|FATAL)\]", log) is not None),
-            ("more than one INFO line after the signal", len(re.findall(r"\[INFO\]", after)) > 1)) if bad]
+            ("not one INFO line after the signal, saying it stopped", [
+                line.endswith(("mambatrack stopped", "mambatrack stopped while starting"))
+                for line in re.findall(r"\[INFO\][^\n]*", after)] != [True])) if bad]
         if problems:
             failures.append(f"run {k} ({moment}, {signal.Signals(sig).name}): {', '.join(problems)}\n{log[-2000:]}")
     print(f"\n{len(RUNS)} stops in {time.monotonic() - started:.0f} s")

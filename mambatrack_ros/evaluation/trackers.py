@@ -2,11 +2,12 @@
 
 Specs (``parse_tracker_spec``):
 
-* ``mambatrack[:CHECKPOINT][,OPTION=VALUE...][,language=on|off][,name=LABEL]`` — ours; CHECKPOINT is a
-  preset name (``tiny``, ``paper``: the committed weights) or a ``.pt`` path; OPTION is any tracker option of
-  ``tracking/options.py`` but the checkpoint (``device=cpu``, ``score_threshold=0.2``; ``enhance=`` is
-  short for ``enhance_mode=``); ``language=off`` ignores the sequences' prompts (the no-description ablation:
-  the tracker then uses the generic prompt, ``types.GENERIC_PROMPT``).
+* ``mambatrack[:CHECKPOINT][,OPTION=VALUE...][,language=on|off][,name=LABEL]`` — ours; CHECKPOINT is the name
+  of shipped weights (``tiny``: ``mambatrack_ros/weights/tiny.pt``) or a ``.pt`` path (a ``paper`` preset run is
+  the user's own checkpoint: none is shipped); OPTION is any tracker option of ``tracking/options.py`` but the
+  checkpoint (``device=cpu``, ``score_threshold=0.2``; ``enhance=`` is short for ``enhance_mode=``);
+  ``language=off`` ignores the sequences' prompts (the no-description ablation: the tracker then uses the
+  generic prompt, ``types.GENERIC_PROMPT``).
 * ``nano[:DIR]`` — ``cv2.TrackerNano`` with the NanoTrack v2 ONNX files (``*backbone*.onnx``, ``*head*.onnx``)
   found in DIR (default: ``$NANOTRACK_DIR``).
 * ``nano3[:DIR]`` — NanoTrack v3 (``nanotrack3.NanoTrack3``, onnxruntime) with the ONNX pair and
@@ -147,10 +148,11 @@ def parse_tracker_spec(text: str) -> TrackerSpec:
 def nanotrack_files(folder: str | Path, kind: str = "nano") -> tuple[Path, Path]:
     """The (backbone, head) ONNX pair in ``folder``; ``kind`` (nano, nano3) only words the errors."""
     env, version = _NANO_DIR_ENV[kind]
-    folder = Path(folder)
-    if not str(folder) or not folder.is_dir():
-        raise FileNotFoundError(f"NanoTrack folder {str(folder)!r} not found: pass {kind}:DIR or set {env} "
-                                f"to a folder with the NanoTrack {version} backbone and head ONNX files")
+    given, folder = str(folder), Path(folder)  # Path("") is ".": the check is on what was given
+    if not given or not folder.is_dir():
+        what = f"NanoTrack folder {given!r} not found" if given else f"no NanoTrack folder given and {env} unset"
+        raise FileNotFoundError(f"{what}: pass {kind}:DIR or set {env} to a folder with the NanoTrack {version} "
+                                "backbone and head ONNX files")
     backbone = sorted(folder.glob("*backbone*.onnx"))
     head = sorted(folder.glob("*head*.onnx"))
     if not backbone or not head:
@@ -312,8 +314,14 @@ def fingerprint(spec: TrackerSpec) -> dict[str, str]:
 
 
 def check_available(spec: TrackerSpec) -> None:
-    """Fail fast in the parent process (missing ONNX files or packages, missing contrib, missing results folder)."""
-    if spec.kind in _OPENCV_KINDS:
+    """Fail fast in the parent process (a missing or unreadable checkpoint, missing ONNX files or packages, missing
+    contrib, missing results folder), before any tracker of the command has run.
+    """
+    if spec.kind == "mambatrack":
+        from mambatrack_ros.model.checkpoint import read_checkpoint
+
+        read_checkpoint(spec.checkpoint)
+    elif spec.kind in _OPENCV_KINDS:
         _opencv_factory(spec)
     elif spec.kind == "nano3":
         NanoTrackConfig.from_yaml(nanotrack3_files(spec.target)[2])

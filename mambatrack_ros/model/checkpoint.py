@@ -61,6 +61,10 @@ def save_checkpoint(path: str | Path, model: MambaTrack, extra: Optional[dict[st
 def read_checkpoint(name_or_path: str | Path, expect_preset: Optional[str] = None) -> dict[str, Any]:
     """The checked payload of one of our checkpoint files (format, preset and config validated)."""
     path = resolve_checkpoint(name_or_path)
+    if path.parent == WEIGHTS_DIR and path.stem == str(name_or_path) and not path.is_file():
+        shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt"))) or "none"
+        raise CheckpointError(f"no shipped weights named {name_or_path!r} (shipped: {shipped}; a preset without "
+                              "them, such as paper, needs your own trained checkpoint's .pt path)")
     payload = read_file(path)
     if not isinstance(payload, dict) or "format" not in payload:
         raise CheckpointError(f"{path}: not a mambatrack_ros checkpoint (no 'format' key); for public Vim or "

@@ -116,6 +116,10 @@ def main(args: list[str] | None = None, managed: bool = False) -> int:
             node.start()
     except (Interrupted, KeyboardInterrupt):
         _teardown(node, None)
+        if "rclpy.logging" in sys.modules:
+            _logger(node).info("mambatrack stopped while starting")
+        else:  # the signal came inside rclpy's import: the line rclpy would print
+            print("[INFO] [mambatrack]: mambatrack stopped while starting", file=sys.stderr, flush=True)
         return 0
     except Exception as err:  # bad parameters, a checkpoint that does not load, CUDA requested but absent
         import traceback

@@ -124,8 +124,9 @@ class TrackerConfig:
     Strings rather than None for "unset", so every field maps onto a ROS parameter.
     """
 
-    checkpoint: str = option("tiny", "A preset name (resolves to the committed mambatrack_ros/weights/<name>.pt) "
-                             "or a checkpoint file path.", pattern=".+", accepts="a preset name or a file path")
+    checkpoint: str = option("tiny", "The name of shipped weights (tiny: mambatrack_ros/weights/tiny.pt) or a "
+                             "checkpoint file path (the paper preset ships none).", pattern=".+",
+                             accepts="a shipped weights name or a file path")
     preset: str = option("", "When set, the checkpoint must hold this preset (paper or tiny).")
     device: str = option("auto", "auto (CUDA when available, else CPU), cpu, cuda or cuda:N.",
                          pattern=r"auto|cpu|cuda(:\d+)?", accepts="auto, cpu, cuda or cuda:N")
