@@ -215,6 +215,17 @@ def _compressed_channel_order(fmt: str) -> str:
     return "rgb" if tail.startswith("rgb") else "bgr"
 
 
+def _single_channel_to_rgb(fmt: str) -> int:
+    """image_transport compresses a Bayer image as its mosaic ('bayer_rggb8; jpeg compressed '): demosaic it by
+    the source encoding before the ';' (8 or 16 bit, the 16-bit one already mapped to 8); else it is grey.
+    """
+    source = fmt.split(";", 1)[0].strip() if ";" in fmt else ""
+    if source.startswith("bayer_") and source.endswith("16"):
+        source = source[:-2] + "8"
+    spec = _SPECS.get(source) if source.startswith("bayer_") else None
+    return spec.to_rgb if spec is not None and spec.to_rgb is not None else cv2.COLOR_GRAY2RGB
+
+
 def compressed_to_rgb(msg: CompressedImage, scale_16bit: tuple[int, int] | None = None) -> np.ndarray:
     """A frame (H, W, 3) uint8 RGB from a JPEG or PNG CompressedImage (8 or 16 bit, grey, colour or alpha); 16-bit
     PNGs map to 8 bits as in `image_to_rgb`.
@@ -239,7 +250,7 @@ def compressed_to_rgb(msg: CompressedImage, scale_16bit: tuple[int, int] | None 
     elif decoded.dtype != np.uint8:
         raise ImageFormatError(_CIMG, "data", str(decoded.dtype), "only 8 and 16 bit images are supported")
     if decoded.ndim == 2 or decoded.shape[2] == 1:
-        return cv2.cvtColor(decoded, cv2.COLOR_GRAY2RGB)
+        return cv2.cvtColor(decoded, _single_channel_to_rgb(fmt))
     rgb_order = _compressed_channel_order(fmt) == "rgb"
     if decoded.shape[2] == 4:
         return cv2.cvtColor(decoded, cv2.COLOR_RGBA2RGB if rgb_order else cv2.COLOR_BGRA2RGB)

@@ -178,6 +178,18 @@ def test_a_failed_conversion_leaves_no_bag_and_says_so(tmp_path, capsys):
     assert not (tmp_path / "n").exists()
 
 
+def test_convert_a_folder_of_frames_alone_with_a_roi(tmp_path, capsys):
+    frames = _sequence_folder(tmp_path / "mine", 3, ["5,6,20,10"] * 3)
+    (frames / "groundtruth_rect.txt").unlink()  # a user's own frames: no ground truth
+    assert convert_main([str(frames), "--roi", "5,6,20,10", "-o", str(tmp_path / "bag")]) == 0
+    with BagReader(tmp_path / "bag") as r:
+        assert r.counts[T.IMAGE] == 3 and T.GROUNDTRUTH not in r.topics
+        (roi,) = [roi_to_box(r.decode(m)) for m in r.messages([T.ROI])]
+    assert roi == (5, 6, 20, 10)
+    assert convert_main([str(frames), "-o", str(tmp_path / "none")]) == 1  # without the ROI nothing says where
+    assert "expected groundtruth_rect.txt or groundtruth.txt" in capsys.readouterr().err
+
+
 def test_convert_refuses_options_it_would_ignore_and_meaningless_numbers(tmp_path, capsys):
     synth = ["synth", "--frames", "3", "--width", "96", "--height", "64"]
     assert convert_main([*synth, "--max-frames", "2", "--roi", "1,1,5,5", "-o", str(tmp_path / "s")]) == 1

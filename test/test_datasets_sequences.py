@@ -132,6 +132,37 @@ def test_frame_and_box_count_mismatch_is_an_error(tmp_path: Path) -> None:
         load_sequence(tmp_path / "s")
 
 
+def test_frames_are_in_numeric_order_and_hidden_files_are_not_frames(tmp_path: Path) -> None:
+    _frames(tmp_path / "s" / "img", n=12, digits=1)  # 1.jpg ... 12.jpg, as ffmpeg's %d.jpg writes them
+    (tmp_path / "s" / "img" / "._1.jpg").write_bytes(b"\x00\x05\x16\x07")  # macOS AppleDouble
+    _boxes(tmp_path / "s" / "groundtruth_rect.txt", rows=[[1, 2, 3, 4]] * 12)
+    seq = load_sequence(tmp_path / "s")
+    assert [p.name for p in seq.frames] == [f"{i}.jpg" for i in range(1, 13)]
+
+
+def test_a_bad_sequence_is_skipped_with_a_warning_and_the_rest_load(tmp_path: Path, caplog) -> None:
+    root = tmp_path / "OTB"
+    for name in ("Basketball", "David", "Zero"):
+        _frames(root / name / "img", n=3)
+    _boxes(root / "Basketball" / "groundtruth_rect.txt")
+    _boxes(root / "David" / "groundtruth_rect.txt", rows=BOXES[:2])  # its ground truth starts later
+    _boxes(root / "Zero" / "groundtruth_rect.txt", rows=[[0, 0, 0, 0], *BOXES[1:]])  # no start box
+    dark = tmp_path / "DarkTrack2021"
+    _frames(dark / "data_seq" / "car1")
+    _boxes(dark / "anno" / "car1.txt")
+    (dark / "data_seq" / "empty").mkdir()
+    _boxes(dark / "anno" / "empty.txt")
+    with caplog.at_level("WARNING"):
+        assert [s.name for s in load_dataset(root)] == ["Basketball"]
+        assert [s.name for s in load_dataset(dark)] == ["car1"]
+    warned = " ".join(r.getMessage() for r in caplog.records)
+    assert "'David': 3 frames but 2 ground-truth rows" in warned and "skipped" in warned
+    assert "'Zero': the first ground-truth box 0,0,0,0 is not a start box" in warned
+    assert "'empty': no frames" in warned
+    with pytest.raises(LayoutError, match="not a start box"):  # one sequence asked for by its folder: an error
+        load_dataset(root / "Zero")
+
+
 def test_malformed_box_line_names_file_and_line(tmp_path: Path) -> None:
     path = tmp_path / "gt.txt"
     path.write_text("1,2,3,4\n1,2,x,4\n")

@@ -1,6 +1,8 @@
 """Running trackers: specs, result files, resume, parallel jobs, darkened protocol, the CLI end to end."""
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -64,6 +66,18 @@ def test_a_nanotrack_spec_without_a_folder_names_its_variable(kind: str, env: st
     monkeypatch.chdir(tmp_path)  # not the current folder, whatever it holds
     with pytest.raises(FileNotFoundError, match=f"no NanoTrack folder given and {env} unset: pass {kind}:DIR"):
         check_available(parse_tracker_spec(kind))
+
+
+def test_mil_starts_on_a_target_of_a_few_pixels() -> None:
+    """OpenCV's MIL never returned from init on a 4x4 box; run in a child so that a hang fails, not blocks."""
+    code = ("import numpy as np\n"
+            "from mambatrack_ros.evaluation.trackers import OpenCVTracker, parse_tracker_spec\n"
+            "frame = (np.random.default_rng(0).random((120, 160, 3)) * 255).astype(np.uint8)\n"
+            "mil = OpenCVTracker(parse_tracker_spec('mil'))\n"
+            "mil.initialize(frame, (60.0, 40.0, 3.0, 2.0))\n"
+            "print(mil.update(frame))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.startswith("("), done.stderr[-2000:]
 
 
 def test_contrib_trackers_need_contrib() -> None:

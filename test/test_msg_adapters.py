@@ -172,6 +172,18 @@ def test_bayer_patterns_demosaic_to_the_scene(rgb, pattern, code):
     assert err < 12 and err < swapped  # right pattern: close to the scene, closer than with R and B swapped
 
 
+@pytest.mark.parametrize("pattern,code", [("rggb", cv2.COLOR_BayerBG2RGB), ("gbrg", cv2.COLOR_BayerGR2RGB)])
+def test_compressed_bayer_is_demosaiced_by_its_source_encoding(rgb, pattern, code):
+    """image_transport's compressed plugin keeps a Bayer image's mosaic and names it before the ';'."""
+    raw = _mosaic(rgb, pattern)
+    _, buf = cv2.imencode(".png", raw)
+    for source in (f"bayer_{pattern}8", f"bayer_{pattern}16"):  # a 16-bit mosaic comes out as 8 bits, then this
+        out = compressed_to_rgb(CompressedImage(format=f"{source}; png compressed ", data=buf.tobytes()))
+        np.testing.assert_array_equal(out, cv2.cvtColor(raw, code))
+    grey = compressed_to_rgb(CompressedImage(format="mono8; png compressed ", data=buf.tobytes()))
+    np.testing.assert_array_equal(grey, cv2.cvtColor(raw, cv2.COLOR_GRAY2RGB))
+
+
 @pytest.mark.parametrize("encoding,to_yuv,back", [
     ("yuv422", cv2.COLOR_RGB2YUV_UYVY, cv2.COLOR_YUV2RGB_UYVY),
     ("uyvy", cv2.COLOR_RGB2YUV_UYVY, cv2.COLOR_YUV2RGB_UYVY),

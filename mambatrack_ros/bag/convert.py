@@ -1,6 +1,7 @@
 """``mambatrack-convert``: make a tracking bag from a video, an image sequence folder, or a synthetic flight.
 
     mambatrack-convert SEQUENCE_FOLDER -o BAG     # OTB / UAV123 layout: img/ + groundtruth_rect.txt
+    mambatrack-convert FRAMES_FOLDER -o BAG --roi x,y,w,h   # frames alone (in img/ or the folder itself)
     mambatrack-convert VIDEO.mp4 -o BAG --roi x,y,w,h [--groundtruth FILE]
     mambatrack-convert synth --seed 7 -o BAG      # a synthetic night flight with exact ground truth
 
@@ -23,8 +24,15 @@ from mambatrack_ros.bag.io import BagError
 from mambatrack_ros.bag.replay import parse_box
 from mambatrack_ros.bag.tracking_bag import valid_box, write_tracking_bag
 from mambatrack_ros.cli_args import positive_float, positive_int
+from mambatrack_ros.datasets import sequences
 from mambatrack_ros.datasets.darken import SequenceDarkener
-from mambatrack_ros.datasets.sequences import LayoutError, load_sequence, read_boxes
+from mambatrack_ros.datasets.sequences import (
+    LayoutError,
+    frame_files,
+    ground_truth_file,
+    load_sequence,
+    read_boxes,
+)
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
 
 
@@ -59,9 +67,14 @@ def video_fps(path: Path) -> float:
 def convert_folder(folder: Path, output: Path, *, fps: float = 30.0, prompt: str | None = None,
                    roi: tuple | None = None, max_frames: int | None = None, darken_seed: int | None = None,
                    storage: str = "mcap", compressed: bool = False) -> int:
-    """An OTB / UAV123 / MMOT-style sequence folder to a bag; returns the number of frames written."""
+    """An OTB / UAV123 / MMOT-style sequence folder to a bag, or with ``roi`` a folder of frames alone; returns the
+    number of frames written.
+    """
     try:
-        seq = load_sequence(folder)
+        if roi is not None and ground_truth_file(folder) is None:  # the user's own frames: the ROI is all there is
+            seq = sequences.Sequence(folder.name, frame_files(folder), np.array([roi], dtype=np.float64))
+        else:
+            seq = load_sequence(folder)
     except LayoutError as err:
         raise BagError(f"sequence folder {folder}: {err}") from None
     if roi is None:

@@ -146,7 +146,35 @@ def read_attributes(path: Path, dataset: str) -> dict[str, bool]:
 
 
 def _frames_in(folder: Path) -> tuple[Path, ...]:
-    return tuple(sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES))
+    """The frames in numeric order (``2.jpg`` before ``10.jpg``, as ffmpeg's ``%d.jpg`` names them); hidden files
+    (macOS's ``._0001.jpg``) are not frames.
+    """
+    return tuple(sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES
+                         and not p.name.startswith(".")), key=lambda p: _natural_key(p.name)))
+
+
+def _natural_key(name: str) -> list[int | str]:
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", name)]
+
+
+def _startable(seq: Sequence) -> Sequence:
+    """``seq``, when its first ground-truth box can start a run (every OPE run starts from it)."""
+    x, y, w, h = seq.gt[0]
+    if not (np.isfinite(seq.gt[0]).all() and w > 0 and h > 0):
+        raise LayoutError(f"sequence {seq.name!r}: the first ground-truth box {x:g},{y:g},{w:g},{h:g} is not a "
+                          "start box (finite, width and height > 0)")
+    return seq
+
+
+def _or_skipped(load: Callable[[], Sequence], where: Path) -> list[Sequence]:
+    """One sequence of a dataset, or none with a warning: a bad sequence (OTB's David, whose ground truth starts
+    at frame 300) must not stop the rest of the dataset from loading.
+    """
+    try:
+        return [_startable(load())]
+    except LayoutError as err:
+        log.warning("%s: %s; skipped", where, err)
+        return []
 
 
 def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
@@ -157,19 +185,31 @@ def _read_text(path: Path | None) -> str:
     return path.read_text(errors="replace").strip() if path is not None else ""
 
 
-def load_sequence(folder: Path | str, dataset: str = "") -> Sequence:
-    """A self-contained sequence folder (OTB/UAV123, MMOT, GOT-10k or LaSOT style)."""
-    folder = Path(folder)
-    gt_path = _first_existing(folder, ("groundtruth_rect.txt", "groundtruth.txt"))
-    if gt_path is None:
-        extra = sorted(folder.glob("groundtruth_rect.*.txt"))  # OTB multi-target: the first target
-        gt_path = extra[0] if extra else None
-    if gt_path is None:
-        raise LayoutError(f"{folder}: expected groundtruth_rect.txt or groundtruth.txt in a sequence folder")
+def ground_truth_file(folder: Path) -> Path | None:
+    """A sequence folder's ground truth: ``groundtruth_rect.txt`` or ``groundtruth.txt``, else (OTB's multi-target
+    folders) the first target's ``groundtruth_rect.1.txt``.
+    """
+    found = _first_existing(folder, ("groundtruth_rect.txt", "groundtruth.txt"))
+    extra = sorted(folder.glob("groundtruth_rect.*.txt")) if found is None else []
+    return found or (extra[0] if extra else None)
+
+
+def frame_files(folder: Path) -> tuple[Path, ...]:
+    """A sequence folder's frames, from ``img/``, ``imgs/`` or the folder itself; LayoutError when there are none."""
     img_dir = next((folder / d for d in ("img", "imgs") if (folder / d).is_dir()), folder)
     frames = _frames_in(img_dir)
     if not frames:
         raise LayoutError(f"{folder}: no {'/'.join(IMAGE_SUFFIXES)} frames in {img_dir}")
+    return frames
+
+
+def load_sequence(folder: Path | str, dataset: str = "") -> Sequence:
+    """A self-contained sequence folder (OTB/UAV123, MMOT, GOT-10k or LaSOT style)."""
+    folder = Path(folder)
+    gt_path = ground_truth_file(folder)
+    if gt_path is None:
+        raise LayoutError(f"{folder}: expected groundtruth_rect.txt or groundtruth.txt in a sequence folder")
+    frames = frame_files(folder)
     gt = read_boxes(gt_path)
     absence = folder / "absence.label"
     if absence.is_file() and len(gt) == len(frames):
@@ -204,11 +244,10 @@ def _load_dark(root: Path, dataset: str) -> list[Sequence]:
             log.warning("%s: no frame folder %s for this annotation; skipped", anno, seq_dir)
             continue
         att = next((p for p in (base / "anno" / "att" / rel, base / "att" / rel) if p.is_file()), None)
-        frames = _frames_in(seq_dir)
-        seqs.append(Sequence(
-            name=rel.with_suffix("").name, frames=frames, gt=read_boxes(anno),
+        seqs += _or_skipped(lambda: Sequence(
+            name=rel.with_suffix("").name, frames=_frames_in(seq_dir), gt=read_boxes(anno),
             language=_read_text(_first_existing(seq_dir, ("language.txt",))),
-            attributes=read_attributes(att, dataset) if att else {}, dataset=dataset))
+            attributes=read_attributes(att, dataset) if att else {}, dataset=dataset), anno)
     return seqs
 
 
@@ -231,7 +270,7 @@ def _load_lasot(root: Path, dataset: str) -> list[Sequence]:
     for cls in sorted(d for d in root.iterdir() if d.is_dir()):
         for seq_dir in _seq_dirs(cls):
             if wanted is None or seq_dir.name in wanted:
-                seqs.append(load_sequence(seq_dir, dataset))
+                seqs += _or_skipped(lambda: load_sequence(seq_dir, dataset), seq_dir)
     return seqs
 
 
@@ -242,7 +281,7 @@ def _load_flat(root: Path, dataset: str) -> list[Sequence]:
         order = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
         by_name = {d.name: d for d in dirs}
         dirs = [by_name[n] for n in order if n in by_name]
-    return [load_sequence(d, dataset) for d in dirs]
+    return [seq for d in dirs for seq in _or_skipped(lambda: load_sequence(d, dataset), d)]
 
 
 def detect_layout(root: Path | str) -> str:
@@ -282,7 +321,7 @@ def load_dataset(root: Path | str, dataset: str | None = None) -> list[Sequence]
     """
     root = Path(root)
     if _first_existing(root, ("groundtruth_rect.txt", "groundtruth.txt")) is not None:
-        return [load_sequence(root, dataset or root.parent.name)]  # one sequence folder given
+        return [_startable(load_sequence(root, dataset or root.parent.name))]  # one sequence folder given
     layout = detect_layout(root)
     seqs = _LOADERS[layout](root, dataset or root.name)
     if not seqs:

@@ -170,9 +170,16 @@ def nanotrack3_files(folder: str | Path) -> tuple[Path, Path, Path]:
     return backbone, head, configs[0]
 
 
-def _int_rect(box: Box) -> tuple[int, int, int, int]:
+_MIL_MIN_SIDE = 5
+"""OpenCV's MIL never returns from ``init`` on a box of 4x4 pixels or smaller (OpenCV 4.x, seen here): a night
+target of a few pixels would hang the whole evaluation, so its start box grows to this side about its centre."""
+
+
+def _int_rect(box: Box, min_side: int = 1) -> tuple[int, int, int, int]:
     x, y, w, h = box
-    return (int(round(x)), int(round(y)), max(1, int(round(w))), max(1, int(round(h))))
+    grow_w, grow_h = max(0.0, min_side - w), max(0.0, min_side - h)
+    x, y, w, h = x - grow_w / 2, y - grow_h / 2, w + grow_w, h + grow_h
+    return (int(round(x)), int(round(y)), max(min_side, int(round(w))), max(min_side, int(round(h))))
 
 
 class OpenCVTracker:
@@ -180,6 +187,7 @@ class OpenCVTracker:
 
     def __init__(self, spec: TrackerSpec) -> None:
         self._factory = _opencv_factory(spec)
+        self._min_side = _MIL_MIN_SIDE if spec.kind == "mil" else 1
         self._tracker = None
         self._box: Box = (0.0, 0.0, 0.0, 0.0)
 
@@ -187,7 +195,7 @@ class OpenCVTracker:
         _seed_c_rand()
         self._tracker = self._factory()
         cv2.setRNGSeed(_OPENCV_SEED)
-        self._tracker.init(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), _int_rect(box))
+        self._tracker.init(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), _int_rect(box, self._min_side))
         self._box = tuple(float(v) for v in box)  # type: ignore[assignment]
 
     def update(self, frame: np.ndarray) -> Box:
