@@ -8,6 +8,9 @@ slow path that ROS users keep hitting (rosidl_python#156).
 from __future__ import annotations
 
 import re
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
@@ -215,6 +218,29 @@ def _compressed_channel_order(fmt: str) -> str:
     return "rgb" if tail.startswith("rgb") else "bgr"
 
 
+_quiet_lock = threading.Lock()
+_quiet_users = [0, 0]  # blocks inside _opencv_quiet, and the log level before the first of them
+
+
+@contextmanager
+def _opencv_quiet() -> Iterator[None]:
+    """OpenCV's log level at FATAL for the block: its decoders print ERROR lines of their own to stderr, which a
+    node's log monitor reads as the node's errors. The level is the process's, so the last block out restores it.
+    """
+    with _quiet_lock:
+        if _quiet_users[0] == 0:
+            _quiet_users[1] = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_FATAL)
+        _quiet_users[0] += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet_users[0] -= 1
+            if _quiet_users[0] == 0:
+                cv2.utils.logging.setLogLevel(_quiet_users[1])
+
+
 def _single_channel_to_rgb(fmt: str) -> int:
     """image_transport compresses a Bayer image as its mosaic ('bayer_rggb8; jpeg compressed '): demosaic it by
     the source encoding before the ';' (8 or 16 bit, the 16-bit one already mapped to 8); else it is grey.
@@ -239,7 +265,8 @@ def compressed_to_rgb(msg: CompressedImage, scale_16bit: tuple[int, int] | None 
     if data.size == 0:
         raise ImageFormatError(_CIMG, "data", "0 bytes", "empty")
     try:
-        decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        with _opencv_quiet():  # its own ERROR line on a broken PNG; the caller gets the reason below instead
+            decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     except cv2.error as err:  # e.g. a header declaring more pixels than OpenCV's safety limit
         reason = str(err).strip().splitlines()[-1]
         raise ImageFormatError(_CIMG, "data", f"{data.size} bytes", f"OpenCV refused to decode it: {reason}") from None

@@ -42,7 +42,7 @@
     publish_debug_image: true
     publish_enhanced_image: true
     enabled: true
-    diagnostics_period: 1.0     # seconds, > 0
+    diagnostics_period: 1.0     # seconds, >= 0.1
     # CPU threads of the worker (torch intra-op, onnxruntime, OpenCV); 0 = 1, which ran 1.2-1.5x faster
     # than 2 on 2 cores (the network's ops are small). More need OMP_WAIT_POLICY=PASSIVE, which the node
     # sets unless told otherwise. Only read at start.

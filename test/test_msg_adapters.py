@@ -281,6 +281,16 @@ def test_compressed_image_claiming_too_many_pixels_is_a_format_error():
     assert err.value.field == "data"
 
 
+def test_a_broken_png_is_a_format_error_without_opencvs_own_error_line(capfd):
+    """A node's log monitor reads OpenCV's '[ERROR:0@...] readHeader IHDR chunk ...' on stderr as the node's error."""
+    level = cv2.utils.logging.getLogLevel()
+    broken = b"\x89PNG\r\n\x1a\n" + b"junk" * 16
+    with pytest.raises(ImageFormatError, match="not a decodable png image"):
+        compressed_to_rgb(CompressedImage(format="png", data=broken))
+    assert "ERROR" not in capfd.readouterr().err
+    assert cv2.utils.logging.getLogLevel() == level, "the process's OpenCV log level is put back"
+
+
 def test_roi_round_trip_and_refusals():
     assert roi_to_box(RegionOfInterest(x_offset=3, y_offset=4, width=20, height=10)) == (3.0, 4.0, 20.0, 10.0)
     roi = box_to_roi((2.6, 3.4, 10.2, 5.0))

@@ -256,6 +256,20 @@ def test_disable_stops_output_and_enable_resumes(harness):
     assert harness.result(harness.image()).detections
 
 
+def test_a_burst_of_service_calls_is_answered_in_full(harness):
+    """A fleet manager calling every node at once: at the default service queue of 10 the rest went unanswered."""
+    client = harness.client.node.create_client(SetBool, "enable", qos_profile=QoSProfile(depth=1000))
+    try:
+        assert client.wait_for_service(timeout_sec=15)
+        futures = [client.call_async(SetBool.Request(data=True)) for _ in range(100)]
+        wait_until(lambda: all(f.done() for f in futures), 60,
+                   what=f"answers to 100 calls ({sum(f.done() for f in futures)} so far)")
+        assert all(f.result().success for f in futures)
+    finally:
+        harness.client.node.destroy_client(client)
+    assert harness.tracking().detections
+
+
 def test_reset_goes_idle_until_the_next_roi(harness):
     before = detections_to_tracks(harness.tracking())[0].track_id
     response = harness.client.call(Trigger, "reset", Trigger.Request())

@@ -56,7 +56,8 @@ def test_the_node_validates_each_tracker_option_by_its_entry() -> None:
     assert settings_from_values({**defaults, **CHANGED}).tracker == TrackerConfig(**CHANGED)
     assert settings_from_values({**defaults, "score_threshold": 0}).tracker.score_threshold == 0.0  # YAML "0"
     for name, bad in (("lost_frames", 0), ("size_rate", 0.0), ("enhance_mode", "sometimes"), ("device", "gpu"),
-                      ("min_box_size", math.inf), ("score_threshold", True), ("checkpoint", "")):
+                      ("min_box_size", math.inf), ("score_threshold", True), ("checkpoint", ""),
+                      ("diagnostics_period", 1e-6)):  # it starved the tracker
         with pytest.raises(ValueError, match=f"parameter {name} must be .*got"):
             settings_from_values({**defaults, name: bad})
     with pytest.raises(ValueError, match="parameter lost_search_factor .* must be at least search_factor"):

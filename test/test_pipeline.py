@@ -156,3 +156,16 @@ def test_an_image_size_change_ends_the_track_with_a_warning(checkpoint, caplog):
     out = pipe.process(rgb_to_image(half, make_header(3, "cam")))
     assert out.started and out.track_id == "2"
     assert pipe.process(rgb_to_image(half, make_header(4, "cam"))).result is not None
+
+
+def test_a_roi_outside_the_image_repeated_at_the_camera_rate_warns_once_a_while(checkpoint, caplog):
+    pipe = TrackingPipeline(TrackerConfig(checkpoint=checkpoint, device="cpu", enhance_mode="never"))
+    with caplog.at_level("WARNING"):
+        for i in range(30):
+            pipe.on_roi((1000.0, 1000.0, 40.0, 40.0))
+            assert not pipe.process(rgb_to_image(scene(i), make_header(i + 1, "cam"))).started
+        pipe.on_roi((2000.0, 10.0, 40.0, 40.0))  # another bad ROI gets its own first warning
+        pipe.process(rgb_to_image(scene(0), make_header(99, "cam")))
+    outside = [r.getMessage() for r in caplog.records if "lies outside the 320x240 image" in r.getMessage()]
+    assert [m.split(" lies")[0] for m in outside] == ["ROI (1000.0, 1000.0, 40.0, 40.0)",
+                                                      "ROI (2000.0, 10.0, 40.0, 40.0)"]

@@ -29,6 +29,7 @@ from std_msgs.msg import String
 from std_srvs.srv import SetBool, Trigger
 from vision_msgs.msg import Detection2DArray
 
+from mambatrack_ros.log_throttle import LogThrottle
 from mambatrack_ros.node.logging_bridge import route_to_ros, unroute
 from mambatrack_ros.node.mailbox import Mailbox, Work
 from mambatrack_ros.node.params import PARAMETERS, NodeSettings, descriptor, settings_from_values
@@ -38,6 +39,7 @@ from mambatrack_ros.node.qos import (
     DIAGNOSTICS_QOS,
     IMAGE_OUT_QOS,
     PROMPT_QOS,
+    SERVICE_QOS,
     image_qos,
 )
 from mambatrack_ros.node.stats import NodeStats
@@ -51,35 +53,6 @@ from msg_adapters.diagnostics import make_diagnostics
 ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
 """Parameters rclpy declares on every node itself."""
 ERROR_HOLD_S = 5.0  # a worker error keeps /diagnostics at ERROR this long, so a monitor cannot miss it
-
-
-class LogThrottle:
-    """First occurrence of a message at once, then at most one per ``period`` s with a count of the rest.
-
-    Keyed by the text, so two different bad inputs each get their first warning (per-call-site throttling
-    would hide the second). Wall time is fine here: this paces the console, it stamps nothing.
-    """
-
-    def __init__(self, period: float = 5.0, max_keys: int = 256) -> None:
-        self._period, self._max_keys = period, max_keys
-        self._seen: dict[str, list[float | int]] = {}
-        self._lock = threading.Lock()
-
-    def check(self, key: str) -> int | None:
-        """None to stay quiet, else the number of repeats suppressed since the last time it was shown."""
-        now = time.monotonic()
-        with self._lock:
-            entry = self._seen.get(key)
-            if entry is None:
-                if len(self._seen) >= self._max_keys:
-                    self._seen.pop(next(iter(self._seen)))
-                self._seen[key] = [now, 0]
-                return 0
-            if now - entry[0] >= self._period:
-                suppressed, entry[0], entry[1] = entry[1], now, 0
-                return int(suppressed)
-            entry[1] += 1
-            return None
 
 
 def _plain(value: Any) -> Any:
@@ -199,8 +172,8 @@ class MambaTrackNode(LifecycleNode):
         self._endpoints = [self._detections_pub, self._enhanced_pub, self._debug_pub, self._diagnostics_pub,
                            self.create_subscription(String, "prompt", self._on_prompt, PROMPT_QOS),
                            self.create_subscription(RegionOfInterest, "init_roi", self._on_roi, COMMAND_QOS),
-                           self.create_service(SetBool, "enable", self._on_enable),
-                           self.create_service(Trigger, "reset", self._on_reset)]
+                           self.create_service(SetBool, "enable", self._on_enable, qos_profile=SERVICE_QOS),
+                           self.create_service(Trigger, "reset", self._on_reset, qos_profile=SERVICE_QOS)]
         self._subscribe_images()
         self._start_diagnostics_timer()
         self._mailbox.reopen()
@@ -314,18 +287,10 @@ class MambaTrackNode(LifecycleNode):
     # --- executor side --------------------------------------------------------------------------------------
 
     def _warn(self, text: str) -> None:
-        line = self._throttled(text)
-        if line is not None:
+        line = self._throttle.line(text)
+        if line is not None:  # each caller logs its line itself: rclpy refuses one call site at two severities
             self.get_logger().warning(line)
 
-    def _throttled(self, text: str) -> str | None:
-        """The line to log now, with the count of repeats held back, or None to stay quiet. Each caller logs
-        it itself: rclpy refuses one call site logging at two severities.
-        """
-        suppressed = self._throttle.check(text)
-        if suppressed is None:
-            return None
-        return text + (f" (repeated {suppressed} more times)" if suppressed else "")
 
     def _on_image(self, raw: bytes) -> None:
         self._post(raw, image_from_cdr)
@@ -364,9 +329,11 @@ class MambaTrackNode(LifecycleNode):
     def _on_clock_jump(self, jump: TimeJump) -> None:
         self._mailbox.post_reset()
         self._stats.clear_latencies()
-        self.get_logger().warning(
+        line = self._throttle.line(  # keyed without the amount: a clock stepping to and fro repeats it
             f"ROS time jumped back {-jump.delta.nanoseconds / 1e9:.3f} s (a bag restarted?): track reset and latency "
-            "statistics restarted; idle until the next init_roi")
+            "statistics restarted; idle until the next init_roi", key="clock jumped back")
+        if line is not None:
+            self.get_logger().warning(line)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection.
@@ -481,7 +448,7 @@ class MambaTrackNode(LifecycleNode):
             self._forget_track()
         if work.prompt is not None and self._pipeline.on_prompt(work.prompt):
             # throttled: a publisher cycling prompts would fill the console; /diagnostics shows the current one
-            line = self._throttled(f"prompt set: {self._pipeline.prompt!r}")
+            line = self._throttle.line(f"prompt set: {self._pipeline.prompt!r}")
             if line is not None:
                 self.get_logger().info(line)
         if work.roi is not None:

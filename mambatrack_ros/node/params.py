@@ -32,7 +32,8 @@ _NODE_OPTIONS = (
     Option("publish_debug_image", bool, True, "Publish debug_image (only computed while someone subscribes)."),
     Option("publish_enhanced_image", bool, True, "Publish enhanced_image (only computed while someone subscribes)."),
     Option("enabled", bool, True, "Process images; the enable service sets this too."),
-    Option("diagnostics_period", float, 1.0, "Seconds between /diagnostics messages.", low=0.0, low_open=True),
+    Option("diagnostics_period", float, 1.0, "Seconds between /diagnostics messages, at least 0.1 (shorter ones "
+           "take the tracker's time: at 1e-6 s its rate fell to an eighth).", low=0.1),
     Option("threads", int, 0, "torch, onnxruntime and OpenCV threads of the worker; 0 = 1 (the tracker's ops are "
            "small: on 2 cores one thread ran 1.2-1.5x faster than two). Read at start only.", low=0),
 )

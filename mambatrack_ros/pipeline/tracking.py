@@ -14,6 +14,7 @@ import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
 from vision_msgs.msg import Detection2DArray
 
+from mambatrack_ros.log_throttle import LogThrottle
 from mambatrack_ros.pipeline.inputs import DEFAULT_MAX_PROMPT_CHARS, check_box, check_prompt, fit_box
 from mambatrack_ros.pipeline.overlay import draw_overlay
 from mambatrack_ros.tracking.options import TrackerConfig
@@ -55,6 +56,7 @@ class TrackingPipeline:
         (`msg_adapters.parse_scale_16bit`)."""
         self._pending_box: Box | None = None if initial_box is None else check_box(initial_box, "initial ROI")
         self._serial = tracks_before
+        self._throttle = LogThrottle()  # a publisher repeating one bad ROI at the camera's rate warns once a while
         if prompt:
             self.on_prompt(prompt)
 
@@ -141,13 +143,18 @@ class TrackingPipeline:
         timings = {"decode": (t1 - t0) * 1e3, "track": (t2 - t1) * 1e3, "outputs": (t3 - t2) * 1e3}
         return PipelineOutput(detections, enhanced, debug, result, stamp_ns(header), self.track_id, started, timings)
 
+    def _warn(self, text: str) -> None:
+        line = self._throttle.line(text)
+        if line is not None:
+            log.warning(line)
+
     def _track(self, frame: np.ndarray, want_enhanced: bool) -> tuple[TrackResult | None, bool]:
         if self._pending_box is not None:
             box, self._pending_box = self._pending_box, None
             fitted = fit_box(box, frame.shape[1], frame.shape[0])
             if fitted is None:
-                log.warning("ROI %s lies outside the %dx%d image; ignored, the track goes on unchanged",
-                            tuple(round(v, 1) for v in box), frame.shape[1], frame.shape[0])
+                self._warn("ROI {} lies outside the {}x{} image; ignored, the track goes on unchanged".format(
+                    tuple(round(v, 1) for v in box), frame.shape[1], frame.shape[0]))
             else:
                 self._serial += 1
                 return self.tracker.initialize(frame, fitted), True
