@@ -17,7 +17,7 @@ import os
 import sys
 from pathlib import Path
 
-from mambatrack_ros.runtime_memory import keep_freed_memory
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # the soak's camera frames
 
@@ -32,8 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--rounds", type=int, default=3, help="track, lose, change prompt: this many times")
     p.add_argument("--no-warm-up", action="store_true", help="start without Tracker.warm_up (as before)")
+    add_threads_argument(p)
     args = p.parse_args(argv)
-    keep_freed_memory()  # as the node and replay run
+    prepare_environment()  # as the node and replay run: passive OpenMP wait, freed buffers kept (torch comes next)
     import numpy as np
     from ros_helpers import moving_square, moving_square_box
 
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
     frames = [moving_square(i, 720, 1280) for i in range(10)]
     black = np.ones((720, 1280, 3), np.uint8)  # near black; np.ones writes its pages now, np.zeros would not
+    apply_threads(args.threads)
     tracker = Tracker(TrackerConfig(checkpoint="tiny", device="cpu"))
     tracker.set_prompt(PROMPTS[0])
     if not args.no_warm_up:

@@ -1,11 +1,14 @@
 """Per-module CPU latency, frames per second and peak memory of the model presets.
 
-    .venv/bin/python benchmarks/bench_model.py                 # both presets, 2 threads
+    .venv/bin/python benchmarks/bench_model.py                 # both presets, one thread (the package's)
     .venv/bin/python benchmarks/bench_model.py --preset tiny --iters 50
     .venv/bin/python benchmarks/bench_model.py --runtime onnxruntime   # onnxruntime around the scans, as the tracker
 
 Each preset runs in its own process so that its peak RSS is its own. Weights are random (speed does not
-depend on them). The figures depend on the machine and on its load: say which machine and how loaded.
+depend on them), and the presets' own box branch (the shipped tiny.pt adds the `ban` box branch: +2.5 ms a frame).
+With ``--runtime onnxruntime`` the rows marked [torch] call modules the tracker only runs inside an onnxruntime
+graph (the Vim layers, the aids and the CMM are in the fused path's graph). The figures depend on the machine and
+on its load: say which machine and how loaded.
 """
 from __future__ import annotations
 
@@ -19,11 +22,14 @@ import sys
 import time
 from typing import Callable
 
-import torch
+from mambatrack_ros.runtime_threads import apply_threads, prepare_environment
 
-from mambatrack_ros.model import build_model, get_preset
-from mambatrack_ros.model.onnx_parts import use_onnxruntime
-from mambatrack_ros.model.selective_scan import fast_scan_available
+prepare_environment()  # before torch is imported, as the commands do
+import torch  # noqa: E402
+
+from mambatrack_ros.model import build_model, get_preset  # noqa: E402
+from mambatrack_ros.model.onnx_parts import use_onnxruntime  # noqa: E402
+from mambatrack_ros.model.selective_scan import fast_scan_available  # noqa: E402
 
 
 def median_ms(fn: Callable[[], object], iters: int, warmup: int = 2) -> tuple[float, float]:
@@ -59,7 +65,7 @@ def ban_rows(encoder: torch.nn.Module, feat_z: torch.Tensor, search: torch.Tenso
 
 
 def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
-    torch.set_num_threads(threads)
+    threads = apply_threads(threads)
     torch.manual_seed(0)
     logging.basicConfig(level=logging.ERROR)
     model = build_model(get_preset(preset)).eval()
@@ -87,7 +93,7 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
             f"stem, search {cfg.search_size}x{cfg.search_size}": median_ms(lambda: model.backbone.stem(search), iters),
             f"stem, template {cfg.template_size}x{cfg.template_size}": median_ms(
                 lambda: model.backbone.stem(template), iters),
-            "visual encoder (search stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
+            "visual encoder (stem + Vim, 320 tokens)": median_ms(lambda: model.backbone(feat_z, search), iters),
             **(ban_rows(model.backbone, feat_z, search, iters) if model.backbone.ban is not None else {}),
             "CMM": median_ms(lambda: model.cmm(tokens[:, n_z:], tokens[:, :n_z], text), iters),
             "fused path (Vim + aids + CMM, in track)": median_ms(
@@ -96,25 +102,28 @@ def bench(preset: str, iters: int, threads: int, runtime: str) -> None:
             "track (a frame: template features cached)": median_ms(lambda: model.track(feat_z, search, text), iters),
             "enhance(search) + track": median_ms(lambda: model.track(feat_z, model.enhance(search), text), slow),
         }
+    if runs_on == "onnxruntime":
+        inside = ("visual encoder", "ban matching aid", "CMM")
+        rows = {(f"{name} [torch]" if name.startswith(inside) else name): v for name, v in rows.items()}
     scan = "compiled CPU kernel" if fast_scan_available() else "REFERENCE (slow) scan"
     load = os.getloadavg()[0]
     print(f"\n== preset {preset}: {threads} threads, torch {torch.__version__}, scan: {scan}, "
           f"runtime: {runs_on}, load average {load:.1f} on {os.cpu_count()} CPUs")
-    print(f"{'':<42} {'wall ms':>9} {'cpu ms':>9}")
+    print(f"{'':<50} {'wall ms':>9} {'cpu ms':>9}")
     for name, (wall, cpu) in rows.items():
-        print(f"{name:<42} {wall:9.2f} {cpu:9.2f}")
+        print(f"{name:<50} {wall:9.2f} {cpu:9.2f}")
     fwd = rows["track (a frame: template features cached)"][0]
     enh = rows["enhance(search) + track"][0]
-    print(f"{'frames/s (wall) without enhancement':<42} {1e3 / fwd:9.1f}")
-    print(f"{'frames/s (wall) with MLLE on every search':<42} {1e3 / enh:9.1f}")
-    print(f"{'RSS after build / peak':<42} {rss_built:6.0f} / {rss_mb():.0f} MB")
+    print(f"{'frames/s (wall) without enhancement':<50} {1e3 / fwd:9.1f}")
+    print(f"{'frames/s (wall) with MLLE on every search':<50} {1e3 / enh:9.1f}")
+    print(f"{'RSS after build / peak':<50} {rss_built:6.0f} / {rss_mb():.0f} MB")
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", choices=["tiny", "paper"], help="one preset, in this process")
     parser.add_argument("--iters", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=0, help="0 (default) = the package's default, one")
     parser.add_argument("--runtime", choices=["torch", "onnxruntime"], default="torch",
                         help="what runs the network around its scans (TrackerConfig.runtime)")
     args = parser.parse_args()

@@ -128,8 +128,9 @@ def paired_change(aucs: list[float], baseline: list[float]) -> str:
     a change means little without its noise (docs/redetection.md).
     """
     gains = [a - b for a, b in zip(aucs, baseline)]
-    se = statistics.stdev(gains) / len(gains) ** 0.5 if len(gains) > 1 else float("nan")
-    return f"{statistics.fmean(gains):+.3f} ± {se:.3f}"
+    if len(gains) < 2:
+        return f"{statistics.fmean(gains):+.3f} (one flight: no error)"
+    return f"{statistics.fmean(gains):+.3f} ± {statistics.stdev(gains) / len(gains) ** 0.5:.3f}"
 
 
 def label(windows: int, interval: int, crops: int, suffix: str) -> str:

@@ -1,12 +1,12 @@
 """Throughput of the bag side: synthetic night-flight rendering, bag writing and reading (mcap, sqlite3),
 and synchronous replay through the tracking pipeline.
 
-    .venv/bin/python benchmarks/bench_replay.py [--frames 100] [--replay-frames 20] [--device cpu]
+    .venv/bin/python benchmarks/bench_replay.py [--frames 100] [--replay-frames 20] [--device cpu] [--threads N]
 
 Replay uses the committed tiny weights when present, else random weights of the same architecture (speed
-does not depend on the values; the table says which), with the enhancer off and in auto mode. Torch runs
-on 2 threads, like the target machine. The load average is printed: on a shared machine figures scale
-with it.
+does not depend on the values; the table says which), with the enhancer off and in auto mode, on the threads
+`mambatrack-replay` uses (`--threads`, default one; OpenMP's passive wait). The load average is printed: on a
+shared machine figures scale with it.
 """
 from __future__ import annotations
 
@@ -16,17 +16,20 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
 
-from mambatrack_ros.bag import topics as T
-from mambatrack_ros.bag.io import BagReader
-from mambatrack_ros.bag.replay import replay
-from mambatrack_ros.bag.tracking_bag import write_tracking_bag
-from mambatrack_ros.model.checkpoint import resolve_checkpoint, save_checkpoint
-from mambatrack_ros.model.mambatrack import build_model
-from mambatrack_ros.model.presets import get_preset
-from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
-from mambatrack_ros.tracking import TrackerConfig
+prepare_environment()  # before torch is imported, as mambatrack-replay does
+import torch  # noqa: E402
+
+from mambatrack_ros.bag import topics as T  # noqa: E402
+from mambatrack_ros.bag.io import BagReader  # noqa: E402
+from mambatrack_ros.bag.replay import replay  # noqa: E402
+from mambatrack_ros.bag.tracking_bag import write_tracking_bag  # noqa: E402
+from mambatrack_ros.model.checkpoint import resolve_checkpoint, save_checkpoint  # noqa: E402
+from mambatrack_ros.model.mambatrack import build_model  # noqa: E402
+from mambatrack_ros.model.presets import get_preset  # noqa: E402
+from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene  # noqa: E402
+from mambatrack_ros.tracking import TrackerConfig  # noqa: E402
 
 
 def checkpoint(tmp: Path) -> tuple[str, str]:
@@ -43,9 +46,11 @@ def main() -> int:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=360)
     p.add_argument("--device", default="cpu")
+    add_threads_argument(p)
     args = p.parse_args()
-    torch.set_num_threads(2)
-    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; torch {torch.__version__}")
+    threads = apply_threads(args.threads)
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; torch {torch.__version__}, "
+          f"{threads} thread(s)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)

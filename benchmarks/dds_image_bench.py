@@ -113,7 +113,6 @@ def run_configuration(in_subscriber: bool, in_publisher: bool, args: argparse.Na
     env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
     if in_subscriber:
         env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(PROFILE)
-    env["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 101))
     out = subprocess.run([sys.executable, __file__, "--role", "subscriber", "--frames", str(args.frames),
                           "--rate", str(args.rate), "--qos", args.qos, "--size", args.size,
                           "--publisher-profile", str(PROFILE) if in_publisher else ""],

@@ -14,14 +14,17 @@ import argparse
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+from mambatrack_ros.runtime_threads import add_threads_argument, apply_threads, prepare_environment
 
-from mambatrack_ros.datasets.sequences import load_sequence
-from mambatrack_ros.evaluation.metrics import score
-from mambatrack_ros.tracking.options import TrackerConfig
-from mambatrack_ros.tracking.tracker import Tracker
-from msg_adapters import array_to_image, image_to_rgb, parse_scale_16bit
+prepare_environment()  # before torch is imported, as the commands do
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mambatrack_ros.datasets.sequences import load_sequence  # noqa: E402
+from mambatrack_ros.evaluation.metrics import score  # noqa: E402
+from mambatrack_ros.tracking.options import TrackerConfig  # noqa: E402
+from mambatrack_ros.tracking.tracker import Tracker  # noqa: E402
+from msg_adapters import array_to_image, image_to_rgb, parse_scale_16bit  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tracking_train"
 BAND_START, COUNTS_PER_LEVEL = 7000, 8
@@ -58,7 +61,9 @@ def main() -> int:
                         default=["uav123_10fps_car14", "uav123_10fps_bike1", "uavdt_S0601"])
     parser.add_argument("--frames", type=int, default=150)
     parser.add_argument("--scales", nargs="+", default=["full", "auto", f"{BAND_START},{BAND_START + 255 * 8}"])
+    add_threads_argument(parser)
     args = parser.parse_args()
+    apply_threads(args.threads)
     folders = [DATA / name for name in args.sequences]
     if not all(folder.is_dir() for folder in folders):
         print(f"skipped: not all of {args.sequences} are in {DATA}")
