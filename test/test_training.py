@@ -242,6 +242,20 @@ def test_last_pt_is_saved_before_each_validation_and_again_with_the_final_scores
     assert last["history"]["val"] == [{"step": 2, "auc": 0.5}] and last["best"] == 0.5
 
 
+def test_a_resumed_run_keeps_its_best_in_a_new_folder_and_a_finished_one_is_not_scored_twice(tmp_path):
+    def stage(resumed, d: Dist) -> Stage:
+        m = resumed if resumed is not None else small_model()
+        return Stage(m, TrackerObjective(m), pairs(), validate=lambda m: {"auc": 0.5}, select_metric="auc")
+
+    first = run(_cfg(tmp_path, 2), stage)
+    assert (tmp_path / "run" / "best.pt").is_file()
+    again = read_checkpoint(run(_cfg(tmp_path, 2), stage, resume=str(first)))["training"]
+    assert [v["step"] for v in again["history"]["val"]] == [2], "the finished run's final scores, once"
+    moved = run(_cfg(tmp_path, 3, "moved"), stage, resume=str(first))  # no better score after the move
+    assert read_checkpoint(moved)["training"]["step"] == 3
+    assert read_checkpoint(tmp_path / "moved" / "best.pt")["training"]["step"] == 2, "export finds the best"
+
+
 def test_a_batch_that_does_not_split_over_the_processes_is_refused(tmp_path, monkeypatch):
     monkeypatch.setattr(runtime, "setup_distributed", lambda: Dist(world=2))
     with pytest.raises(ValueError, match="--batch-size 3 does not split evenly over 2 processes"):

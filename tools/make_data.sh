@@ -12,6 +12,9 @@ SHARED=${SHARED:-../shared/data}
 TRAIN=${MAMBATRACK_TRAIN:-.venv/bin/mambatrack-train}
 HELD_OUT="uav123_10fps_person12_1 uavdt_S1606"
 link() { mkdir -p "$2" && ln -sfn "$(realpath "$1")" "$2/$(basename "$1")"; }
+for folder in tracking tracking_train tracking_eval; do
+  [ -d "$SHARED/$folder" ] || { echo "make_data.sh: $SHARED/$folder not found; set SHARED to the shared data folder" >&2; exit 2; }
+done
 for group in ${@:-train val eval}; do
   case $group in
     train)

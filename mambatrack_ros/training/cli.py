@@ -1,7 +1,8 @@
 """`mambatrack-train`: stage 1 (`enhancer`), stage 2 (`tracker`), `export` of a release checkpoint, and the data
 helpers `render` (generated flights), `stretch` (shape-validation copies) and `sheet` (an enhancer contact sheet).
 
-Multi-GPU / multi-node: start the same command with `torchrun --nproc_per_node N ...`; on CPU, DDP runs
+Multi-GPU / multi-node: `torchrun --nproc_per_node N --no-python mambatrack-train ...` (torchrun runs a script
+or, with -m, `mambatrack_ros.training.cli`; a console script needs --no-python); on CPU, DDP runs
 over gloo. `--resume auto` continues from `<out>/last.pt` when it exists, with the run's own options; a new run
 needs an empty (or new) `--out`.
 """
@@ -144,7 +145,7 @@ def parser() -> argparse.ArgumentParser:
     trk.add_argument("--ban-weights", default="", metavar="PTH",
                      help="nanotrackv3.pth: load its head into the ban matching aid (match pixelwise+ban or ban), "
                           "read through the stem's own 1x1 projection")
-    trk.add_argument("--box", default="", choices=("", *BOXES),
+    trk.add_argument("--box", default="", choices=("", *BOXES), metavar="{" + ",".join(BOXES) + "}",
                      help="the box part instead of the preset's: center (the centre head's towers), ban (NanoTrack "
                           "v3's box branch on the stem maps) or center+ban (both, fused)")
     trk.add_argument("--box-weights", default="", metavar="PTH",

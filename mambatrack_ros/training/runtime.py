@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import signal
 import threading
 import time
@@ -396,13 +397,16 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
     stage = build_stage(resumed, d)
     stage.model.to(d.device)
     r = _Run(cfg, stage, d, state)
+    if resume and d.main:
+        _carry_best(Path(resume).parent / "best.pt", r.out / "best.pt")
     per_rank = cfg.batch_size // d.world
     loader = DataLoader(stage.dataset, batch_size=per_rank, sampler=StepSampler(r.step, cfg.steps, per_rank, d.rank,
                         d.world), num_workers=cfg.workers)
     with _stop_on_signals() as stop:
         r.train(iter(loader), stop)
     final = r.save("last.pt")  # before the final validation, so that a failing one costs no training
-    if stage.validate is not None:
+    validated = bool(r.history["val"]) and r.history["val"][-1]["step"] == r.step  # a finished run resumed
+    if stage.validate is not None and not validated:
         r.validate()
         r.save("last.pt")  # with the final scores
     if d.main:
@@ -411,6 +415,14 @@ def run(cfg: TrainConfig, build_stage: Callable[[nn.Module | None, Dist], Stage]
         dist.barrier()
     teardown_distributed()
     return final
+
+
+def _carry_best(old: Path, new: Path) -> None:
+    """A run resumed into another ``--out`` keeps its best score, so its ``best.pt`` must come along: a later
+    validation writes one only when it beats that score, and export would find none.
+    """
+    if old.is_file() and not new.exists():
+        shutil.copy2(old, new)
 
 
 def write_curves(history: dict, out: Path, stage: str) -> Path:
