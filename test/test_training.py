@@ -197,6 +197,15 @@ def test_resume_continues_at_the_same_step_with_the_same_optimiser(tmp_path):
         torch.testing.assert_close(v, resumed["model"][k], msg=f"{k} differs after resume")
 
 
+def test_curves_give_the_legend_the_width_its_names_need(tmp_path):
+    from mambatrack_ros.training.plot import plot_curves
+
+    name = "val precision/synth_val20_otb-dark"  # a validation set's name, as history.json holds them
+    path = plot_curves({"Loss/total": [(1, 1.0), (2, 0.5)], name: [(1, 0.5), (2, 0.6)]}, tmp_path / "c.png")
+    image = cv2.imread(str(path))
+    assert image.shape[1] > 900 and (image[:, -8:] == 255).all(), "nothing drawn up to the right edge"
+
+
 def test_resume_with_another_length_moves_a_learning_rate_drop_still_ahead(tmp_path):
     def cfg(steps: int, drop_at: float) -> TrainConfig:
         return TrainConfig(out=str(tmp_path / "run"), steps=steps, lr_drop_at=drop_at, lr=1e-3, batch_size=2,
