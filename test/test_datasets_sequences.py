@@ -152,6 +152,7 @@ def test_a_bad_sequence_is_skipped_with_a_warning_and_the_rest_load(tmp_path: Pa
     _boxes(dark / "anno" / "car1.txt")
     (dark / "data_seq" / "empty").mkdir()
     _boxes(dark / "anno" / "empty.txt")
+    _boxes(dark / "anno" / "bird1_1.txt")  # UAV123's split annotations: no frame folder of that name
     with caplog.at_level("WARNING"):
         assert [s.name for s in load_dataset(root)] == ["Basketball"]
         assert [s.name for s in load_dataset(dark)] == ["car1"]
@@ -159,6 +160,8 @@ def test_a_bad_sequence_is_skipped_with_a_warning_and_the_rest_load(tmp_path: Pa
     assert "'David': 3 frames but 2 ground-truth rows" in warned and "skipped" in warned
     assert "'Zero': the first ground-truth box 0,0,0,0 is not a start box" in warned
     assert "'empty': no frames" in warned
+    assert f"{root}: 2 of 3 sequences skipped (above); the results cover the other 1" in warned
+    assert "bird1_1.txt: no frame folder" in warned and f"{dark}: 2 of 3 sequences skipped" in warned
     with pytest.raises(LayoutError, match="not a start box"):  # one sequence asked for by its folder: an error
         load_dataset(root / "Zero")
 

@@ -166,15 +166,14 @@ def _startable(seq: Sequence) -> Sequence:
     return seq
 
 
-def _or_skipped(load: Callable[[], Sequence], where: Path) -> list[Sequence]:
-    """One sequence of a dataset, or none with a warning: a bad sequence (OTB's David, whose ground truth starts
-    at frame 300) must not stop the rest of the dataset from loading.
+def _attempt(load: Callable[[], Sequence], where: Path) -> Sequence | str:
+    """One sequence of a dataset, or why it cannot be run: a bad sequence (OTB's David, whose ground truth starts
+    at frame 300) must not stop the rest of the dataset from loading (`load_dataset` says what it skipped).
     """
     try:
-        return [_startable(load())]
+        return _startable(load())
     except LayoutError as err:
-        log.warning("%s: %s; skipped", where, err)
-        return []
+        return f"{where}: {err}"
 
 
 def _first_existing(folder: Path, names: tuple[str, ...]) -> Path | None:
@@ -232,22 +231,22 @@ def _dark_root(root: Path) -> Path | None:
     return inner[0] if len(inner) == 1 else None
 
 
-def _load_dark(root: Path, dataset: str) -> list[Sequence]:
+def _load_dark(root: Path, dataset: str) -> list[Sequence | str]:
     base = _dark_root(root) or root
-    seqs = []
+    seqs: list[Sequence | str] = []
     for anno in sorted((base / "anno").rglob("*.txt")):
         rel = anno.relative_to(base / "anno")
         if "att" in rel.parts[:-1]:
             continue
         seq_dir = base / "data_seq" / rel.with_suffix("")
         if not seq_dir.is_dir():
-            log.warning("%s: no frame folder %s for this annotation; skipped", anno, seq_dir)
+            seqs.append(f"{anno}: no frame folder {seq_dir} for this annotation")
             continue
         att = next((p for p in (base / "anno" / "att" / rel, base / "att" / rel) if p.is_file()), None)
-        seqs += _or_skipped(lambda: Sequence(
+        seqs.append(_attempt(lambda: Sequence(
             name=rel.with_suffix("").name, frames=_frames_in(seq_dir), gt=read_boxes(anno),
             language=_read_text(_first_existing(seq_dir, ("language.txt",))),
-            attributes=read_attributes(att, dataset) if att else {}, dataset=dataset), anno)
+            attributes=read_attributes(att, dataset) if att else {}, dataset=dataset), anno))
     return seqs
 
 
@@ -261,27 +260,27 @@ def _is_lasot(root: Path) -> bool:
                for c in root.iterdir() if c.is_dir() for s in c.iterdir() if s.is_dir())
 
 
-def _load_lasot(root: Path, dataset: str) -> list[Sequence]:
+def _load_lasot(root: Path, dataset: str) -> list[Sequence | str]:
     wanted: set[str] | None = None
     listing = root / "testing_set.txt"
     if listing.is_file():
         wanted = {line.strip() for line in listing.read_text().splitlines() if line.strip()}
-    seqs = []
+    seqs: list[Sequence | str] = []
     for cls in sorted(d for d in root.iterdir() if d.is_dir()):
         for seq_dir in _seq_dirs(cls):
             if wanted is None or seq_dir.name in wanted:
-                seqs += _or_skipped(lambda: load_sequence(seq_dir, dataset), seq_dir)
+                seqs.append(_attempt(lambda: load_sequence(seq_dir, dataset), seq_dir))
     return seqs
 
 
-def _load_flat(root: Path, dataset: str) -> list[Sequence]:
+def _load_flat(root: Path, dataset: str) -> list[Sequence | str]:
     listing = root / "list.txt"  # GOT-10k: the split's order
     dirs = _seq_dirs(root)
     if listing.is_file():
         order = [line.strip() for line in listing.read_text().splitlines() if line.strip()]
         by_name = {d.name: d for d in dirs}
         dirs = [by_name[n] for n in order if n in by_name]
-    return [seq for d in dirs for seq in _or_skipped(lambda: load_sequence(d, dataset), d)]
+    return [_attempt(lambda: load_sequence(d, dataset), d) for d in dirs]
 
 
 def detect_layout(root: Path | str) -> str:
@@ -309,7 +308,7 @@ def detect_layout(root: Path | str) -> str:
         "groundtruth.txt (a GOT-10k split folder); <class>/<class>-<n>/img/ + groundtruth.txt (LaSOT)")
 
 
-_LOADERS: dict[str, Callable[[Path, str], list[Sequence]]] = {
+_LOADERS: dict[str, Callable[[Path, str], list[Sequence | str]]] = {
     "dark": _load_dark, "mmot": _load_flat, "otb": _load_flat, "got10k": _load_flat, "lasot": _load_lasot,
 }
 
@@ -323,7 +322,14 @@ def load_dataset(root: Path | str, dataset: str | None = None) -> list[Sequence]
     if _first_existing(root, ("groundtruth_rect.txt", "groundtruth.txt")) is not None:
         return [_startable(load_sequence(root, dataset or root.parent.name))]  # one sequence folder given
     layout = detect_layout(root)
-    seqs = _LOADERS[layout](root, dataset or root.name)
+    loaded = _LOADERS[layout](root, dataset or root.name)
+    seqs = [s for s in loaded if isinstance(s, Sequence)]
+    skipped = [s for s in loaded if isinstance(s, str)]
+    for reason in skipped:
+        log.warning("%s; skipped", reason)
+    if skipped:  # a report over fewer sequences than the benchmark has must not pass unnoticed
+        log.warning("%s: %d of %d sequences skipped (above); the results cover the other %d", root, len(skipped),
+                    len(loaded), len(seqs))
     if not seqs:
         raise LayoutError(f"{root}: looks like the {layout} layout but holds no complete sequence")
     log.info("%s: %d sequences (%s layout)", root, len(seqs), layout)
