@@ -345,6 +345,29 @@ def test_a_publisher_cycling_prompts_gets_a_log_line_per_prompt_not_per_change(h
     assert track.class_id == PROMPT
 
 
+def test_a_valid_prompt_then_a_bad_one_while_the_node_is_busy_keeps_the_valid_one(harness, tmp_path):
+    """Each message is read and checked: with a subscription depth of 1 the bad one displaced the good one unread."""
+    harness.start()
+    other = random_checkpoint(tmp_path, seed=1)  # other weights: reloading them keeps the executor busy a while
+    client = harness.client.node.create_client(SetParameters, "/mambatrack/set_parameters")
+    try:
+        assert client.wait_for_service(timeout_sec=15)
+        request = SetParameters.Request(parameters=[ParameterMsg(name="checkpoint", value=ParameterValue(
+            type=ParameterType.PARAMETER_STRING, string_value=other))])
+        future = client.call_async(request)
+        time.sleep(0.1)  # the reload has begun
+        harness.prompt_pub.publish(make_string("silver drone"))
+        harness.prompt_pub.publish(make_string("   "))
+        wait_until(future.done, 60, what="the reload")
+        assert future.result().results[0].successful
+    finally:
+        harness.client.node.destroy_client(client)
+    harness.diagnostics.clear()
+    harness.status(lambda s: s.values.get("prompt") == "silver drone")
+    harness.prompt_pub.publish(make_string(PROMPT))
+    harness.status(lambda s: s.values.get("prompt") == PROMPT)
+
+
 def test_parameters_are_validated_and_applied_at_run_time(harness):
     ok, reason = harness.set_parameter("score_threshold", 2.0)
     assert not ok and "score_threshold" in reason

@@ -16,10 +16,12 @@ def image_qos(reliability: str) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-# The last prompt is latched: a node started after the prompt was published still receives it.
-PROMPT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+# The last prompt is latched: a node started after the prompt was published still receives it. Commands queue 10
+# deep: each is read and checked, and the newest valid one wins (the mailbox keeps one), so a bad message right
+# after a good one cannot displace it unread while the executor is busy (a model reload).
+PROMPT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
 DETECTIONS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                             durability=DurabilityPolicy.VOLATILE)
