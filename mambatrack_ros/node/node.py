@@ -291,7 +291,6 @@ class MambaTrackNode(LifecycleNode):
         if line is not None:  # each caller logs its line itself: rclpy refuses one call site at two severities
             self.get_logger().warning(line)
 
-
     def _on_image(self, raw: bytes) -> None:
         self._post(raw, image_from_cdr)
 
