@@ -24,7 +24,6 @@ from mambatrack_ros.bag.io import BagError
 from mambatrack_ros.bag.replay import parse_box
 from mambatrack_ros.bag.tracking_bag import valid_box, write_tracking_bag
 from mambatrack_ros.cli_args import positive_float, positive_int
-from mambatrack_ros.datasets import sequences
 from mambatrack_ros.datasets.darken import SequenceDarkener
 from mambatrack_ros.datasets.sequences import (
     LayoutError,
@@ -33,6 +32,7 @@ from mambatrack_ros.datasets.sequences import (
     load_sequence,
     read_boxes,
 )
+from mambatrack_ros.datasets.sequences import Sequence as DatasetSequence
 from mambatrack_ros.synthetic.night_flight import NightFlightConfig, NightFlightScene
 
 
@@ -72,7 +72,7 @@ def convert_folder(folder: Path, output: Path, *, fps: float = 30.0, prompt: str
     """
     try:
         if roi is not None and ground_truth_file(folder) is None:  # the user's own frames: the ROI is all there is
-            seq = sequences.Sequence(folder.name, frame_files(folder), np.array([roi], dtype=np.float64))
+            seq = DatasetSequence(folder.name, frame_files(folder), np.array([roi], dtype=np.float64))
         else:
             seq = load_sequence(folder)
     except LayoutError as err:

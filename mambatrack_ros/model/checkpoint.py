@@ -30,12 +30,15 @@ WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 _RESERVED = {"format", "version", "preset", "config", "model", "storage_dtype"}
 
 
+def _shipped_name(text: str) -> bool:
+    """Whether ``text`` names shipped weights ("tiny") rather than a file."""
+    return bool(text) and "/" not in text and "\\" not in text and not text.endswith((".pt", ".pth"))
+
+
 def resolve_checkpoint(name_or_path: str | Path) -> Path:
     """A bare name ("tiny") means mambatrack_ros/weights/<name>.pt; anything else is a path."""
     text = str(name_or_path)
-    if text and "/" not in text and "\\" not in text and not text.endswith((".pt", ".pth")):
-        return WEIGHTS_DIR / f"{text}.pt"
-    return Path(text).expanduser()
+    return WEIGHTS_DIR / f"{text}.pt" if _shipped_name(text) else Path(text).expanduser()
 
 
 def save_checkpoint(path: str | Path, model: MambaTrack, extra: Optional[dict[str, Any]] = None,
@@ -61,7 +64,7 @@ def save_checkpoint(path: str | Path, model: MambaTrack, extra: Optional[dict[st
 def read_checkpoint(name_or_path: str | Path, expect_preset: Optional[str] = None) -> dict[str, Any]:
     """The checked payload of one of our checkpoint files (format, preset and config validated)."""
     path = resolve_checkpoint(name_or_path)
-    if path.parent == WEIGHTS_DIR and path.stem == str(name_or_path) and not path.is_file():
+    if _shipped_name(str(name_or_path)) and not path.is_file():
         shipped = ", ".join(sorted(p.stem for p in WEIGHTS_DIR.glob("*.pt"))) or "none"
         raise CheckpointError(f"no shipped weights named {name_or_path!r} (shipped: {shipped}; a preset without "
                               "them, such as paper, needs your own trained checkpoint's .pt path)")

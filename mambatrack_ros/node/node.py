@@ -286,8 +286,8 @@ class MambaTrackNode(LifecycleNode):
 
     # --- executor side --------------------------------------------------------------------------------------
 
-    def _warn(self, text: str) -> None:
-        line = self._throttle.line(text)
+    def _warn(self, text: str, key: str | None = None) -> None:
+        line = self._throttle.line(text, key)
         if line is not None:  # each caller logs its line itself: rclpy refuses one call site at two severities
             self.get_logger().warning(line)
 
@@ -328,11 +328,9 @@ class MambaTrackNode(LifecycleNode):
     def _on_clock_jump(self, jump: TimeJump) -> None:
         self._mailbox.post_reset()
         self._stats.clear_latencies()
-        line = self._throttle.line(  # keyed without the amount: a clock stepping to and fro repeats it
+        self._warn(  # keyed without the amount: a clock stepping to and fro repeats it
             f"ROS time jumped back {-jump.delta.nanoseconds / 1e9:.3f} s (a bag restarted?): track reset and latency "
             "statistics restarted; idle until the next init_roi", key="clock jumped back")
-        if line is not None:
-            self.get_logger().warning(line)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """Validate the whole new set, apply it, or reject it with the reason; the old values stay on rejection.
